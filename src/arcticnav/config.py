@@ -32,6 +32,9 @@ class GpsConfig(_Model):
     hdop_mean: float = Field(1.0, gt=0)
     hdop_std: float = Field(0.15, ge=0, description="std of the slowly varying HDOP")
     hdop_tau_s: float = Field(300.0, gt=0, description="correlation time of the HDOP variation [s]")
+    hdop_min: float = Field(
+        0.6, gt=0, description="lower clip of the varying HDOP (never above hdop_mean in effect)"
+    )
     vdop_per_hdop: float = Field(1.6, gt=0, description="VDOP / HDOP ratio")
     outage_rate_per_h: float = Field(2.0, ge=0, description="mean number of outages per hour")
     outage_mean_s: float = Field(8.0, gt=0, description="mean outage length [s]")
@@ -91,8 +94,9 @@ class WeatherConfig(_Model):
     name: str = "overcast"
     sun_elevation_deg: float = Field(30.0, ge=-10, le=90)
     sun_azimuth_deg: float = Field(135.0, description="compass azimuth, clockwise from north")
-    sun_strength: float = Field(0.5, ge=0, le=1.5)
-    ambient: float = Field(0.45, ge=0, le=1.5)
+    sun_strength: float = Field(0.3, ge=0, le=1.5)
+    ambient: float = Field(0.55, ge=0, le=1.5, description="ambient light (the headlight's ambient term)")
+    sky_light: float = Field(0.25, ge=0, le=1.5, description="diffuse light from the zenith (overcast sky)")
     shadows: bool = False
     sky_zenith_rgb: tuple[float, float, float] = (0.62, 0.66, 0.72)
     sky_horizon_rgb: tuple[float, float, float] = (0.85, 0.86, 0.88)
@@ -105,16 +109,16 @@ class WeatherConfig(_Model):
 
 WEATHER_PRESETS: dict[str, WeatherConfig] = {
     "clear": WeatherConfig(
-        name="clear", sun_elevation_deg=35.0, sun_strength=0.85, ambient=0.3, shadows=True,
+        name="clear", sun_elevation_deg=35.0, sun_strength=0.75, ambient=0.35, sky_light=0.15, shadows=True,
         sky_zenith_rgb=(0.22, 0.42, 0.78), sky_horizon_rgb=(0.70, 0.80, 0.93), cloud_cover=0.15,
     ),
     "overcast": WeatherConfig(name="overcast"),
     "flat_light": WeatherConfig(
-        name="flat_light", sun_strength=0.12, ambient=0.72, sky_zenith_rgb=(0.80, 0.81, 0.83),
+        name="flat_light", sun_strength=0.05, ambient=0.85, sky_light=0.08, sky_zenith_rgb=(0.80, 0.81, 0.83),
         sky_horizon_rgb=(0.88, 0.88, 0.89), fog_start_m=600.0, fog_end_m=6000.0, fog_rgb=(0.86, 0.86, 0.87),
     ),
     "whiteout": WeatherConfig(
-        name="whiteout", sun_strength=0.05, ambient=0.8, sky_zenith_rgb=(0.9, 0.9, 0.91),
+        name="whiteout", sun_strength=0.0, ambient=0.9, sky_light=0.05, sky_zenith_rgb=(0.9, 0.9, 0.91),
         sky_horizon_rgb=(0.91, 0.91, 0.92), fog_start_m=40.0, fog_end_m=400.0, fog_rgb=(0.91, 0.91, 0.92),
         snow_tint_rgb=(0.97, 0.97, 0.98),
     ),

@@ -1,0 +1,137 @@
+"""Command-line front end (typer). Thin: lazy imports, domain errors become one line and exit code 1.
+
+``arcticnav --debug COMMAND ...`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0] if __doc__ else None)
+sim_app = typer.Typer(no_args_is_help=True, help="Glacier simulator: record traverses with ground truth.")
+app.add_typer(sim_app, name="sim")
+
+_STATE = {"debug": False}  # set once per process by the --debug callback
+
+
+@app.callback()
+def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False) -> None:
+    """arcticnav: vision-based navigation for low-cost glacier rovers, and its glacier simulator."""
+    _STATE["debug"] = debug
+
+
+@contextmanager
+def _domain_errors() -> Iterator[None]:
+    """Turn bad input into one clear line on stderr and exit code 1."""
+    try:
+        yield
+    except (ValueError, OSError) as exc:
+        if _STATE["debug"]:
+            raise
+        message = str(exc) or exc.__class__.__name__
+        typer.echo(f"error: {message.splitlines()[0]}", err=True)
+        raise typer.Exit(1) from None
+
+
+@contextmanager
+def _progress(description: str) -> Iterator:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
+    ) as bar:
+        task = bar.add_task(description, total=1.0)
+        yield lambda fraction: bar.update(task, completed=fraction)
+
+
+def _sim_config(
+    *, config_file: Path | None, world: str, weather: str, seed: int, duration: float, gps_model: str,
+    gps_sigma: float,
+):
+    from arcticnav.config import SimConfig, load_yaml, weather_preset
+
+    weather_preset(weather)  # validates the name
+    base = load_yaml(config_file, SimConfig) if config_file is not None else SimConfig()
+    if duration <= 0:
+        raise ValueError(f"--duration must be positive, got {duration}")
+    if gps_model not in ("white", "markov"):
+        raise ValueError(f"--gps-model must be 'white' or 'markov', got {gps_model!r}")
+    if gps_sigma < 0:
+        raise ValueError(f"--gps-sigma must be >= 0, got {gps_sigma}")
+    return base.model_copy(
+        update={
+            "world": world, "weather": weather, "seed": seed, "duration_s": duration,
+            "gps": base.gps.model_copy(update={"model": gps_model, "sigma_m": gps_sigma}),
+        }
+    )
+
+
+@sim_app.command("record")
+def sim_record(
+    out: Annotated[Path, typer.Option("--out", help="output traverse directory")],
+    world: Annotated[str, typer.Option(help="terrain preset or GeoTIFF DEM")] = "hummocky",
+    weather: Annotated[str, typer.Option(help="clear | overcast | flat_light | whiteout")] = "overcast",
+    seed: int = 0,
+    duration: Annotated[float, typer.Option(help="seconds of driving")] = 60.0,
+    path: Annotated[str, typer.Option(help="straight | loop | switchback | waypoints.csv")] = "switchback",
+    gps_model: Annotated[str, typer.Option(help="white | markov")] = "markov",
+    gps_sigma: Annotated[float, typer.Option(help="rated GPS 1-sigma per axis [m]")] = 10.0,
+    config: Annotated[Path | None, typer.Option(help="YAML SimConfig (CLI options override)")] = None,
+    overwrite: bool = False,
+) -> None:
+    """Simulate a traverse and write it as a ROS 2 bag (MCAP) + terrain.tif + traverse.yaml."""
+    with _domain_errors():
+        from arcticnav.sim.record import record_traverse
+
+        cfg = _sim_config(
+            config_file=config, world=world, weather=weather, seed=seed, duration=duration,
+            gps_model=gps_model, gps_sigma=gps_sigma,
+        )
+        with _progress(f"recording {cfg.world} / {cfg.weather}") as update:
+            summary = record_traverse(cfg, out, path=path, overwrite=overwrite, progress=update)
+        typer.echo(
+            f"wrote {summary.frames} frames, {summary.gps_fixes} GPS fixes, {summary.distance_m:.1f} m "
+            f"driven to {summary.out_dir}"
+        )
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/demo"),
+    duration: Annotated[float, typer.Option(help="seconds of driving")] = 60.0,
+    world: str = "hummocky",
+    weather: str = "overcast",
+    seed: int = 0,
+) -> None:
+    """The main job on the embedded default world: simulate, record, and draw the traverse."""
+    with _domain_errors():
+        from arcticnav.eval.sim_figures import contact_sheet, traverse_map
+        from arcticnav.sim.record import record_traverse
+
+        cfg = _sim_config(
+            config_file=None, world=world, weather=weather, seed=seed, duration=duration, gps_model="markov",
+            gps_sigma=10.0,
+        )
+        traverse = out / "traverse"
+        with _progress(f"simulating {cfg.duration_s:.0f} s on {cfg.world} / {cfg.weather}") as update:
+            summary = record_traverse(cfg, traverse, path="switchback", overwrite=True, progress=update)
+        sheet = contact_sheet(traverse, out / "contact_sheet.png")
+        top = traverse_map(traverse, out / "map.png")
+        typer.echo(f"traverse: {traverse} ({summary.frames} frames, {summary.distance_m:.1f} m)")
+        typer.echo(f"contact sheet: {sheet}")
+        typer.echo(f"map: {top}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
