@@ -17,22 +17,21 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.split
 sim_app = typer.Typer(no_args_is_help=True, help="Glacier simulator: record traverses with ground truth.")
 app.add_typer(sim_app, name="sim")
 
-_STATE = {"debug": False}  # set once per process by the --debug callback
-
-
 @app.callback()
-def _main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False) -> None:
+def _main(
+    ctx: typer.Context, debug: Annotated[bool, typer.Option("--debug", help="show tracebacks")] = False
+) -> None:
     """arcticnav: vision-based navigation for low-cost glacier rovers, and its glacier simulator."""
-    _STATE["debug"] = debug
+    ctx.obj = {"debug": debug}
 
 
 @contextmanager
-def _domain_errors() -> Iterator[None]:
-    """Turn bad input into one clear line on stderr and exit code 1."""
+def _domain_errors(ctx: typer.Context) -> Iterator[None]:
+    """Turn bad input into one clear line on stderr and exit code 1 (a traceback with --debug)."""
     try:
         yield
     except (ValueError, OSError) as exc:
-        if _STATE["debug"]:
+        if (ctx.find_root().obj or {}).get("debug"):
             raise
         message = str(exc) or exc.__class__.__name__
         typer.echo(f"error: {message.splitlines()[0]}", err=True)
@@ -75,6 +74,7 @@ def _sim_config(
 
 @sim_app.command("record")
 def sim_record(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", help="output traverse directory")],
     world: Annotated[str, typer.Option(help="terrain preset or GeoTIFF DEM")] = "hummocky",
     weather: Annotated[str, typer.Option(help="clear | overcast | flat_light | whiteout")] = "overcast",
@@ -87,7 +87,7 @@ def sim_record(
     overwrite: bool = False,
 ) -> None:
     """Simulate a traverse and write it as a ROS 2 bag (MCAP) + terrain.tif + traverse.yaml."""
-    with _domain_errors():
+    with _domain_errors(ctx):
         from arcticnav.sim.record import record_traverse
 
         cfg = _sim_config(
@@ -104,6 +104,7 @@ def sim_record(
 
 @app.command()
 def demo(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/demo"),
     duration: Annotated[float, typer.Option(help="seconds of driving")] = 60.0,
     world: str = "hummocky",
@@ -111,7 +112,7 @@ def demo(
     seed: int = 0,
 ) -> None:
     """The main job on the embedded default world: simulate, record, and draw the traverse."""
-    with _domain_errors():
+    with _domain_errors(ctx):
         from arcticnav.eval.sim_figures import contact_sheet, traverse_map
         from arcticnav.sim.record import record_traverse
 

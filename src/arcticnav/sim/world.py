@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.config import CameraConfig, RoverConfig, TextureConfig, WeatherConfig
-from arcticnav.geometry import quat_multiply
+from arcticnav.geometry import quat_multiply, quat_to_matrix
 from arcticnav.sim import textures
 from arcticnav.sim.rover import (
     ROVER_GEOM_GROUP,
@@ -208,7 +208,7 @@ class World:
         start = np.array([x, y, float(site.drivable.elevation(np.array(x), np.array(y))) + ride_height_m(rover) + 0.05])
         d = site.drivable
         hfields = [
-            _Hfield("background", self._hidden_background(site), site.background.x0_m, site.background.y0_m,
+            _Hfield("background", site.background.elevation_m, site.background.x0_m, site.background.y0_m,
                     site.background.cell_m, "background", collides=False),
             _Hfield("drivable", d.elevation_m, d.x0_m, d.y0_m, d.cell_m, "drivable", collides=True),
         ]
@@ -244,12 +244,10 @@ class World:
         self._right = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"wheel_r{k}") for k in range(n)]
         self._left_dof = [self._joint_dof(f"wheel_l{k}") for k in range(n)]
         self._right_dof = [self._joint_dof(f"wheel_r{k}") for k in range(n)]
+        root = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, "rover_root")
+        self._root_qpos = int(self.model.jnt_qposadr[root])
         accel = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SENSOR, "accel")
         self._accel_adr = self.model.sensor_adr[accel]
-
-    @staticmethod
-    def _hidden_background(site: Site) -> NDArray[np.float64]:
-        return site.background.elevation_m
 
     def _joint_dof(self, name: str) -> int:
         jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
@@ -273,6 +271,17 @@ class World:
         self.command(0.0, 0.0)
         self.step(max(1, int(round(duration_s / self.model.opt.timestep))))
 
+    def set_base_pose(self, pose: Pose) -> None:
+        """Place the rover kinematically (at rest) at ``pose`` of ``base_link`` in world ENU.
+
+        For renders at chosen poses (thesis 3.2.3: frames at random positions and headings); physics
+        resumes from there on the next :meth:`step`.
+        """
+        self.data.qpos[self._root_qpos : self._root_qpos + 3] = pose.position_m
+        self.data.qpos[self._root_qpos + 3 : self._root_qpos + 7] = pose.orientation_wxyz
+        self.data.qvel[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
     def base_pose(self) -> Pose:
         """``base_link`` in world ENU."""
         return Pose(self.data.xpos[self._body].copy(), self.data.xquat[self._body].copy())
@@ -280,8 +289,6 @@ class World:
     def camera_pose(self) -> Pose:
         """``camera_optical`` in world ENU."""
         base = self.base_pose()
-        from arcticnav.geometry import quat_to_matrix
-
         r = quat_to_matrix(base.orientation_wxyz)
         position = base.position_m + r @ self.camera_in_base.position_m
         return Pose(position, quat_multiply(base.orientation_wxyz, self.camera_in_base.orientation_wxyz))
