@@ -83,7 +83,11 @@ class RoverConfig(_Model):
     mass_kg: float = 9.0
     wheel_radius_m: float = 0.07
     wheels_per_side: int = Field(4, ge=2)
-    friction: float = Field(0.9, gt=0, description="tread-snow friction coefficient")
+    wheelbase_m: float = Field(0.5, gt=0, description="first to last road wheel of a tread [m]")
+    friction: float = Field(0.9, gt=0, description="tread-snow traction coefficient (limits the drive force)")
+    lateral_friction: float = Field(
+        0.4, gt=0, description="road wheel-snow friction: lateral grip, and the resistance to turning"
+    )
     max_speed_mps: float = 1.0
     max_yaw_rate_radps: float = 0.8
 
@@ -97,7 +101,11 @@ class WeatherConfig(_Model):
     sun_strength: float = Field(0.3, ge=0, le=1.5)
     ambient: float = Field(0.55, ge=0, le=1.5, description="ambient light (the headlight's ambient term)")
     sky_light: float = Field(0.25, ge=0, le=1.5, description="diffuse light from the zenith (overcast sky)")
-    shadows: bool = False
+    shadows: bool = Field(
+        False,
+        description="cast shadows: 3x render time, and MuJoCo's shadow map speckles the terrain beyond "
+        "the shadow box; off in every preset, on with shadows=true",
+    )
     sky_zenith_rgb: tuple[float, float, float] = (0.62, 0.66, 0.72)
     sky_horizon_rgb: tuple[float, float, float] = (0.85, 0.86, 0.88)
     cloud_cover: float = Field(1.0, ge=0, le=1)
@@ -109,8 +117,8 @@ class WeatherConfig(_Model):
 
 WEATHER_PRESETS: dict[str, WeatherConfig] = {
     "clear": WeatherConfig(
-        name="clear", sun_elevation_deg=35.0, sun_strength=0.75, ambient=0.35, sky_light=0.15, shadows=True,
-        sky_zenith_rgb=(0.22, 0.42, 0.78), sky_horizon_rgb=(0.70, 0.80, 0.93), cloud_cover=0.15,
+        name="clear", sun_elevation_deg=35.0, sun_strength=0.75, ambient=0.35, sky_light=0.15,
+        sky_zenith_rgb=(0.28, 0.48, 0.80), sky_horizon_rgb=(0.78, 0.85, 0.93), cloud_cover=0.15,
     ),
     "overcast": WeatherConfig(name="overcast"),
     "flat_light": WeatherConfig(

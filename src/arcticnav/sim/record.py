@@ -113,7 +113,6 @@ def record_traverse(
         "control": _steps(CONTROL_RATE_HZ, dt),
     }
     metadata = {
-        "simulator": True,
         "world": config.world if site is None else site.name,
         "path": path,
         "weather": weather.model_dump(mode="json"),

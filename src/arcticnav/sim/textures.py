@@ -13,6 +13,8 @@ All textures are (H, W, 3) uint8 RGB arrays; nothing here touches MuJoCo.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.fft
 from numpy.typing import NDArray
@@ -22,44 +24,64 @@ from arcticnav.config import TextureConfig
 U8Image = NDArray[np.uint8]
 
 
-def periodic_noise(
-    size_px: int,
-    rng: np.random.Generator,
-    *,
-    f_min_cpp: float,
-    f_max_cpp: float,
-    exponent: float = 1.0,
-    anisotropy: float = 1.0,
-    angle_rad: float = 0.0,
-) -> NDArray[np.float32]:
-    """Seamless zero-mean unit-std noise with a band-limited power-law amplitude spectrum.
+@dataclass(frozen=True)
+class NoiseBand:
+    """One component of a noise texture: a band-limited power-law spectrum and its std in the sum.
 
-    Parameters
-    ----------
-    size_px : side of the square output.
-    f_min_cpp, f_max_cpp : pass band in cycles per pixel (0 < f_min < f_max <= 0.5).
-    exponent : amplitude falls as ``f**-exponent`` inside the band (1 = pink).
-    anisotropy : > 1 stretches the features along ``angle_rad`` (wind streaks); 1 is isotropic.
+    ``f_min_cpp`` and ``f_max_cpp`` are in cycles per pixel (0 < f_min < f_max <= 0.5); the amplitude
+    falls as ``f**-exponent`` inside the band; ``anisotropy`` > 1 stretches features along
+    ``angle_rad`` (wind streaks).
+    """
+
+    std: float
+    f_min_cpp: float
+    f_max_cpp: float
+    exponent: float = 1.0
+    anisotropy: float = 1.0
+    angle_rad: float = 0.0
+
+    def amplitude(self, fx: NDArray[np.float32], fy: NDArray[np.float32]) -> NDArray[np.float32]:
+        c, s = np.float32(np.cos(self.angle_rad)), np.float32(np.sin(self.angle_rad))
+        f = np.sqrt(((fx * c + fy * s) * np.float32(self.anisotropy)) ** 2 + (fy * c - fx * s) ** 2)
+        band = (f >= self.f_min_cpp) & (f <= self.f_max_cpp)
+        amp = np.zeros_like(f)
+        amp[band] = f[band] ** np.float32(-self.exponent)
+        return amp
+
+
+def periodic_noise(size_px: int, rng: np.random.Generator, bands: list[NoiseBand]) -> NDArray[np.float32]:
+    """Seamless zero-mean Gaussian noise, the sum of independent ``bands`` each with its own std.
+
+    Generated in the Fourier domain with a single inverse FFT (float32 throughout): the sum of
+    independent Gaussian fields is the Gaussian field whose power spectrum is the sum of theirs.
     """
     fy = np.fft.fftfreq(size_px).astype(np.float32)[:, None]
     fx = np.fft.rfftfreq(size_px).astype(np.float32)[None, :]
-    c, s = np.float32(np.cos(angle_rad)), np.float32(np.sin(angle_rad))
-    f = np.sqrt(((fx * c + fy * s) * np.float32(anisotropy)) ** 2 + (fy * c - fx * s) ** 2)
-    band = (f >= f_min_cpp) & (f <= f_max_cpp)
-    amp = np.zeros_like(f)
-    amp[band] = f[band] ** np.float32(-exponent)
-    # White complex Gaussian coefficients shaped by the amplitude spectrum (float32 throughout).
-    spectrum = np.empty(f.shape, dtype=np.complex64)
-    spectrum.real = amp * rng.standard_normal(f.shape, dtype=np.float32)
-    spectrum.imag = amp * rng.standard_normal(f.shape, dtype=np.float32)
-    field = scipy.fft.irfft2(spectrum, s=(size_px, size_px), workers=-1)
-    field -= field.mean()
-    return field / max(float(field.std()), 1e-12)
+    # Hermitian weight of each rfft column (the columns not stored count twice in the variance).
+    weight = np.full(fx.shape, 2.0, dtype=np.float32)
+    weight[:, 0] = 1.0
+    if size_px % 2 == 0:
+        weight[:, -1] = 1.0
+    power = np.zeros((size_px, fx.shape[1]), dtype=np.float32)
+    for band in bands:
+        amp2 = band.amplitude(fx, fy) ** 2
+        total = float(np.sum(amp2 * weight))
+        if total > 0.0:
+            power += np.float32(band.std**2 / total) * amp2
+    amp = np.sqrt(power) * np.float32(size_px**2)  # irfft2 divides by size_px**2
+    spectrum = np.empty(power.shape, dtype=np.complex64)
+    spectrum.real = amp * rng.standard_normal(power.shape, dtype=np.float32)
+    spectrum.imag = amp * rng.standard_normal(power.shape, dtype=np.float32)
+    spectrum /= np.float32(np.sqrt(2.0))
+    return scipy.fft.irfft2(spectrum, s=(size_px, size_px), workers=-1)
 
 
 def _to_rgb(shade: NDArray[np.float32], tint_rgb: tuple[float, float, float]) -> U8Image:
-    rgb = np.clip(shade[..., None] * np.asarray(tint_rgb, dtype=np.float32), 0.0, 1.0)
-    return (rgb * 255.0 + 0.5).astype(np.uint8)
+    shade8 = np.clip(shade * 255.0, 0.0, 255.0)
+    rgb = np.empty(shade.shape + (3,), dtype=np.uint8)
+    for channel, tint in enumerate(tint_rgb):
+        rgb[..., channel] = (shade8 * np.float32(tint) + 0.5).astype(np.uint8)
+    return rgb
 
 
 def snow_texture(config: TextureConfig, tint_rgb: tuple[float, float, float]) -> U8Image:
@@ -69,36 +91,30 @@ def snow_texture(config: TextureConfig, tint_rgb: tuple[float, float, float]) ->
     from 1 m to ~15 m has texture at the pixel scale, over a faint 0.25-20 m mottling; its mean
     brightness is 0.9 of the tint.
     """
-    rng = np.random.default_rng(config.seed)
-    n = config.size_px
-    grain = periodic_noise(n, rng, f_min_cpp=max(config.texel_m / 0.25, 1.0 / n), f_max_cpp=0.5, exponent=0.35)
-    mottling = periodic_noise(n, rng, f_min_cpp=1.0 / n, f_max_cpp=config.texel_m / 0.25, exponent=1.0)
-    streaks = periodic_noise(
-        n, rng, f_min_cpp=max(config.texel_m / 1.0, 1.0 / n), f_max_cpp=0.05, anisotropy=6.0, angle_rad=0.6
-    )
-    shade = (
-        0.90 + 0.5 * config.grain_contrast * np.tanh(0.7 * grain) + 0.02 * mottling
-        + config.streak_strength * streaks
-    )
-    return _to_rgb(shade, tint_rgb)
+    n, t = config.size_px, config.texel_m
+    bands = [
+        NoiseBand(0.5 * config.grain_contrast, max(t / 0.25, 1.0 / n), 0.5, exponent=0.35),
+        NoiseBand(0.02, 1.0 / n, t / 0.25),
+        NoiseBand(config.streak_strength, max(t / 1.0, 1.0 / n), 0.05, anisotropy=6.0, angle_rad=0.6),
+    ]
+    return _to_rgb(0.90 + periodic_noise(n, np.random.default_rng(config.seed), bands), tint_rgb)
 
 
 def ice_texture(config: TextureConfig) -> U8Image:
-    """Exposed blue glacier ice: smooth blue base, fine grain, sparse bright air-bubble flecks."""
-    rng = np.random.default_rng(config.seed + 1)
-    n = config.size_px
-    grain = periodic_noise(n, rng, f_min_cpp=max(config.texel_m / 0.3, 1.0 / n), f_max_cpp=0.5, exponent=0.9)
-    mottling = periodic_noise(n, rng, f_min_cpp=1.0 / n, f_max_cpp=config.texel_m / 0.5, exponent=1.5)
-    flecks = (periodic_noise(n, rng, f_min_cpp=0.15, f_max_cpp=0.5) > 2.6).astype(np.float32)
-    shade = 0.80 + 0.5 * config.grain_contrast * np.tanh(0.7 * grain) + 0.08 * mottling + 0.25 * flecks
-    return _to_rgb(shade, (0.62, 0.78, 0.90))
+    """Exposed blue glacier ice: pale blue base, fine grain and a soft mottling (air bubbles, cracks)."""
+    n, t = config.size_px, config.texel_m
+    bands = [
+        NoiseBand(0.5 * config.grain_contrast, max(t / 0.3, 1.0 / n), 0.5, exponent=0.9),
+        NoiseBand(0.08, 1.0 / n, t / 0.5, exponent=1.5),
+    ]
+    shade = 0.85 + periodic_noise(n, np.random.default_rng(config.seed + 1), bands)
+    return _to_rgb(shade, (0.74, 0.85, 0.93))
 
 
 def water_texture(size_px: int, seed: int) -> U8Image:
     """Melt water on ice: dark blue-grey with faint ripples."""
-    rng = np.random.default_rng(seed + 2)
-    ripples = periodic_noise(size_px, rng, f_min_cpp=0.02, f_max_cpp=0.2, anisotropy=2.0, angle_rad=1.0)
-    return _to_rgb(0.9 + 0.05 * ripples, (0.30, 0.45, 0.55))
+    bands = [NoiseBand(0.05, 0.02, 0.2, anisotropy=2.0, angle_rad=1.0)]
+    return _to_rgb(0.9 + periodic_noise(size_px, np.random.default_rng(seed + 2), bands), (0.30, 0.45, 0.55))
 
 
 def mountain_texture(
@@ -121,7 +137,7 @@ def mountain_texture(
     size = (size_px, size_px)
     slope = cv2.resize(slope_deg[::-1].astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
     elev = cv2.resize(elevation_m[::-1].astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
-    noise = periodic_noise(size_px, rng, f_min_cpp=2.0 / size_px, f_max_cpp=0.25, exponent=1.2)
+    noise = periodic_noise(size_px, rng, [NoiseBand(1.0, 2.0 / size_px, 0.25, exponent=1.2)])
     # Rock shows where the face is too steep to hold snow; a little lower on high, wind-scoured ridges.
     threshold = rock_slope_deg - 4.0 * noise - 3.0 * (elev > np.percentile(elev, 90))
     rock = 1.0 / (1.0 + np.exp(-(slope - threshold) / 2.0))

@@ -3,8 +3,9 @@ an offscreen camera renderer that returns colour and metric depth from one rende
 
 Geometry (see DESIGN.md): the drivable terrain is one heightfield (cells <= 1.2 m) whose geom sits at
 world x, y; the distant mountains are a second, coarse heightfield that lies below the drivable one
-inside its bounds. Exposed ice and melt water are visual-only heightfields 2-3 cm above the snow,
-cropped to where they occur, so their outlines follow the interpolated terrain rather than the grid.
+inside its bounds. Exposed ice and melt water are visual-only heightfields 2-3 cm above the snow
+(sunk below it elsewhere), in tiles only where they occur; their outlines follow the interpolated
+terrain rather than the grid.
 
 MuJoCo's ``<visual><map>`` znear/zfar/fog values are fractions of ``<statistic extent>``; the world fixes
 ``extent = EXTENT_M`` so that those fractions are simple metre conversions.
@@ -23,11 +24,10 @@ from arcticnav.geometry import quat_multiply, quat_to_matrix
 from arcticnav.sim import textures
 from arcticnav.sim.rover import (
     ROVER_GEOM_GROUP,
-    TrackDrive,
     camera_in_base,
     ride_height_m,
     rover_mjcf,
-    wheel_offsets_m,
+    track_drive,
 )
 from arcticnav.sim.terrain import SURFACE_ICE, SURFACE_WATER, Site, Terrain
 from arcticnav.types import CameraModel, Pose
@@ -37,7 +37,8 @@ import mujoco  # noqa: E402  (MUJOCO_GL must be set before the import)
 
 EXTENT_M = 1000.0  # [m] <statistic extent>: the unit of MuJoCo's fractional clip and fog distances
 ZNEAR_M = 0.05  # [m]
-ZFAR_M = 40000.0  # [m] beyond the farthest mountain; depth at or past this is sky
+ZFAR_M = 40000.0  # [m] far clip plane; MuJoCo draws the skybox just inside it
+SKY_DEPTH_M = 20000.0  # [m] depths beyond this are sky: twice the farthest terrain a world may hold
 OVERLAY_LIFT_M = {SURFACE_ICE: 0.02, SURFACE_WATER: 0.03}  # [m] above the snow surface
 OVERLAY_SINK_M = 0.25  # [m] below the snow surface where the overlay is absent
 
@@ -77,20 +78,32 @@ class _Hfield:
         return (z / max(float(z.max()), 1e-3)).astype(np.float32).ravel()
 
 
-def _overlay(terrain: Terrain, surface_class: int, name: str) -> _Hfield | None:
-    """A visual-only heightfield just above the snow where ``terrain.surface == surface_class``."""
-    if terrain.surface is None or not np.any(terrain.surface == surface_class):
-        return None
-    rows, cols = np.nonzero(terrain.surface == surface_class)
-    r0, r1 = max(rows.min() - 2, 0), min(rows.max() + 3, terrain.surface.shape[0])
-    c0, c1 = max(cols.min() - 2, 0), min(cols.max() + 3, terrain.surface.shape[1])
-    inside = terrain.surface[r0:r1, c0:c1] == surface_class
-    lift = np.where(inside, OVERLAY_LIFT_M[surface_class], -OVERLAY_SINK_M)
-    z = terrain.elevation_m[r0:r1, c0:c1] + lift
-    return _Hfield(
-        name, z, terrain.x0_m + c0 * terrain.cell_m, terrain.y0_m + r0 * terrain.cell_m, terrain.cell_m,
-        name, collides=False,
-    )
+def _overlays(terrain: Terrain, surface_class: int, name: str, *, block: int = 40) -> list[_Hfield]:
+    """Visual-only heightfields just above the snow where ``terrain.surface == surface_class``.
+
+    The grid is cut into ``block`` x ``block`` cell tiles and only tiles holding the class get a
+    heightfield, so the renderer draws few triangles where the class is absent.
+    """
+    if terrain.surface is None:
+        return []
+    present = terrain.surface == surface_class
+    ny, nx = present.shape
+    out = []
+    for r0 in range(0, ny - 1, block):
+        for c0 in range(0, nx - 1, block):
+            r1, c1 = min(r0 + block + 1, ny), min(c0 + block + 1, nx)
+            tile = present[r0:r1, c0:c1]
+            if not tile.any():
+                continue
+            lift = np.where(tile, OVERLAY_LIFT_M[surface_class], -OVERLAY_SINK_M)
+            out.append(
+                _Hfield(
+                    f"{name}_{r0}_{c0}", terrain.elevation_m[r0:r1, c0:c1] + lift,
+                    terrain.x0_m + c0 * terrain.cell_m, terrain.y0_m + r0 * terrain.cell_m, terrain.cell_m,
+                    name, collides=False,
+                )
+            )
+    return out
 
 
 def sun_direction(weather: WeatherConfig) -> NDArray[np.float64]:
@@ -213,9 +226,10 @@ class World:
             _Hfield("drivable", d.elevation_m, d.x0_m, d.y0_m, d.cell_m, "drivable", collides=True),
         ]
         for cls, name in ((SURFACE_ICE, "ice"), (SURFACE_WATER, "water")):
-            overlay = _overlay(d, cls, name)
-            if overlay is not None:
-                hfields.append(overlay)
+            hfields += _overlays(d, cls, name)
+        b = site.background.bounds
+        if np.hypot(max(abs(b[0]), abs(b[1])), max(abs(b[2]), abs(b[3]))) > SKY_DEPTH_M / 2:
+            raise ValueError(f"background terrain reaches beyond {SKY_DEPTH_M / 2:.0f} m from the origin")
         xml = _world_xml(site, hfields, weather, camera, rover, textures_cfg, start, start_yaw_rad, physics_dt_s)
         self.model = mujoco.MjModel.from_xml_string(xml)
         for h in hfields:
@@ -237,34 +251,35 @@ class World:
         mujoco.mj_forward(self.model, self.data)
         self.camera = CameraModel.from_fovy(camera.width_px, camera.height_px, camera.fovy_deg)
         self.camera_in_base = camera_in_base(camera, rover)
-        self.drive = TrackDrive(track_m=2.0 * abs(wheel_offsets_m(rover)[0, 1]), wheel_radius_m=rover.wheel_radius_m)
+        self.drive = track_drive(rover, gravity_mps2=float(-self.model.opt.gravity[2]))
+        self._command = (0.0, 0.0)
         self._body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "rover")
-        n = rover.wheels_per_side
-        self._left = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"wheel_l{k}") for k in range(n)]
-        self._right = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"wheel_r{k}") for k in range(n)]
-        self._left_dof = [self._joint_dof(f"wheel_l{k}") for k in range(n)]
-        self._right_dof = [self._joint_dof(f"wheel_r{k}") for k in range(n)]
+        self._treads = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"tread_{s}") for s in "lr"]
+        self._velocity = np.zeros(6)
         root = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, "rover_root")
         self._root_qpos = int(self.model.jnt_qposadr[root])
         accel = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SENSOR, "accel")
         self._accel_adr = self.model.sensor_adr[accel]
-
-    def _joint_dof(self, name: str) -> int:
-        jid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
-        return int(self.model.jnt_dofadr[jid])
 
     @property
     def time_s(self) -> float:
         return float(self.data.time)
 
     def command(self, v_mps: float, omega_radps: float) -> None:
-        """Set the track servos for a body speed and yaw rate (held until the next command)."""
-        left, right = self.drive.wheel_rates(v_mps, omega_radps)
-        self.data.ctrl[self._left] = left
-        self.data.ctrl[self._right] = right
+        """Set the commanded body speed [m/s] and yaw rate [rad/s] (held until the next command)."""
+        self._command = (float(v_mps), float(omega_radps))
+
+    def body_velocity(self) -> tuple[float, float]:
+        """Forward speed [m/s] and yaw rate [rad/s] of the body in its own frame."""
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_BODY, self._body, self._velocity, 1)
+        return float(self._velocity[3]), float(self._velocity[2])
 
     def step(self, n: int = 1) -> None:
-        mujoco.mj_step(self.model, self.data, nstep=n)
+        """Advance ``n`` physics steps, updating the tread traction servo before each."""
+        for _ in range(n):
+            v, omega = self.body_velocity()
+            self.data.ctrl[self._treads] = self.drive.traction(*self._command, v, omega)
+            mujoco.mj_step(self.model, self.data)
 
     def settle(self, duration_s: float = 1.0) -> None:
         """Let the rover come to rest on the terrain with the tracks stopped."""
@@ -294,10 +309,8 @@ class World:
         return Pose(position, quat_multiply(base.orientation_wxyz, self.camera_in_base.orientation_wxyz))
 
     def track_speeds_mps(self) -> tuple[float, float]:
-        """Mean left and right wheel surface speeds (what the encoders measure) [m/s]."""
-        qvel = self.data.qvel
-        r = self.rover_config.wheel_radius_m
-        return float(np.mean(qvel[self._left_dof]) * r), float(np.mean(qvel[self._right_dof]) * r)
+        """Left and right track speeds [m/s] the motors hold (what the encoders measure)."""
+        return self.drive.track_speeds(*self._command)
 
     def specific_force_body(self) -> NDArray[np.float64]:
         """Accelerometer reading (specific force, gravity included) in the body frame [m/s^2]."""
@@ -308,7 +321,7 @@ class Renderer:
     """Offscreen renderer for the rover's forward camera: RGB and metric z-depth from one pass.
 
     Rover geoms (group 3) are hidden. Depth is z-depth along the optical axis in metres; pixels that
-    see only sky get ``inf``.
+    see only sky (the skybox, drawn near the far plane) get ``inf``.
     """
 
     def __init__(self, world: World) -> None:
@@ -320,7 +333,7 @@ class Renderer:
         self._gl.make_current()
         self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
-        self._scene = mujoco.MjvScene(model, maxgeom=200)
+        self._scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 100)
         self._option = mujoco.MjvOption()
         self._option.geomgroup[ROVER_GEOM_GROUP] = 0
         self._camera = mujoco.MjvCamera()
@@ -351,7 +364,7 @@ class Renderer:
         buffer = np.flipud(self._depth)
         # OpenGL's non-linear depth buffer to metric z-depth; the far plane (sky) becomes inf.
         depth = (self._near / (1.0 - buffer * (1.0 - self._near / self._far))).astype(np.float32)
-        depth[buffer >= 1.0] = np.inf
+        depth[depth > SKY_DEPTH_M] = np.inf
         return rgb, depth
 
     def close(self) -> None:

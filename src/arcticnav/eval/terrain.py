@@ -1,0 +1,510 @@
+"""Terrain-map evaluation (thesis 5.3, Table 7, Figures 52-57) and the synthetic observations it uses.
+
+Until the SLAM stack supplies real landmarks, observations are synthesised from the true terrain along
+an S-shaped switchback traverse:
+
+* landmarks: points seen 20-100 m ahead of and beside the rover (range log-uniform in 5-100 m, so that
+  near ones dominate as in SLAM; the map keeps those initialised beyond 20 m), with a 3x3 covariance
+  elongated along the viewing ray whose elevation std grows with range; the estimate is the true point
+  plus a draw from that covariance, turned into elevation observations by eq 63
+  (:func:`arcticnav.mapping.observations.landmark_elevations`);
+* slopes: world-frame ``(dz/dx, dz/dy)`` samples of ground 3-60 m ahead within the camera's field of
+  view, with 2.3 deg angle noise, averaged on a 5 m grid within 2.5 m of each node
+  (:func:`arcticnav.mapping.observations.grid_slopes`).
+
+This module does file I/O and plotting (it is ``eval/``); the mapping core does neither.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from arcticnav.mapping.gp import ElevationObs, SlopeObs, SquaredExponential, TerrainGP
+from arcticnav.mapping.observations import LandmarkSelection, grid_slopes, landmark_elevations
+
+FloatArray = NDArray[np.float64]
+
+
+class TrueTerrain(Protocol):
+    """What the evaluation needs of a ground-truth terrain (``arcticnav.sim.terrain.Terrain`` fits)."""
+
+    def elevation(self, x: Any, y: Any) -> FloatArray: ...
+
+    def gradient(self, x: Any, y: Any) -> FloatArray: ...
+
+
+# ----------------------------------------------------------------------------------------------- path
+
+
+def s_path(
+    bounds: tuple[float, float, float, float],
+    *,
+    length_m: float = 540.0,
+    extent_frac: float = 0.6,
+    step_m: float = 1.0,
+) -> FloatArray:
+    """An S-shaped traverse (one sine period across the site, two switchback bends), south to north.
+
+    Parameters
+    ----------
+    bounds : (xmin, xmax, ymin, ymax) of the site [m]
+    length_m : float
+        Path length [m] (the thesis's traverse: 537 m).
+    extent_frac : float
+        Fraction of the site's height the path spans.
+    step_m : float
+        Spacing of the returned vertices along the path [m].
+
+    Returns
+    -------
+    (N, 2) ndarray
+        Vertices every ``step_m`` metres, world x, y [m].
+    """
+    xmin, xmax, ymin, ymax = bounds
+    cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
+    span = extent_frac * (ymax - ymin)
+    if length_m <= span:
+        raise ValueError(f"path length {length_m} m must exceed its north-south span {span:.0f} m")
+    t = np.linspace(0.0, 1.0, 4001)
+
+    def curve(amp: float) -> FloatArray:
+        return np.column_stack([cx + amp * np.sin(2 * np.pi * t), cy - span / 2 + span * t])
+
+    def length(amp: float) -> float:
+        return float(np.sum(np.hypot(*np.diff(curve(amp), axis=0).T)))
+
+    lo, hi = 0.0, 0.5 * (xmax - xmin)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if length(mid) < length_m else (lo, mid)
+    pts = curve(0.5 * (lo + hi))
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    si = np.arange(0.0, s[-1] + 1e-9, step_m)
+    return np.column_stack([np.interp(si, s, pts[:, 0]), np.interp(si, s, pts[:, 1])])
+
+
+def _headings(path: FloatArray) -> FloatArray:
+    d = np.gradient(path, axis=0)
+    return np.arctan2(d[:, 1], d[:, 0])
+
+
+# ------------------------------------------------------------------------------ synthetic observations
+
+
+@dataclass(frozen=True)
+class LandmarkSynthesis:
+    """Noise model of synthesised SLAM landmarks (ranges in metres from the camera)."""
+
+    n_candidates: int = 9000
+    range_m: tuple[float, float] = (5.0, 100.0)
+    half_fov_deg: float = 60.0  # ahead and aside
+    sigma_z_m: tuple[float, float] = (0.3, 0.03)  # sigma_z = a + b * range
+    sigma_range_frac: float = 0.02  # along the ray
+    sigma_cross_frac: float = 0.004  # across the ray, horizontal
+
+
+@dataclass(frozen=True)
+class SlopeSynthesis:
+    """Noise model of synthesised world-frame slope samples."""
+
+    samples_per_m: float = 60.0
+    range_m: tuple[float, float] = (3.0, 60.0)
+    half_fov_deg: float = 25.0
+    sigma_deg: float = 2.3
+
+
+@dataclass(frozen=True)
+class SyntheticObservations:
+    """Synthesised observations, each tagged with the path fraction at which it was made."""
+
+    landmark_mean_m: FloatArray  # (N, 3)
+    landmark_cov_m2: FloatArray  # (N, 3, 3)
+    landmark_init_range_m: FloatArray  # (N,)
+    landmark_path_frac: FloatArray  # (N,)
+    slope_xy_m: FloatArray  # (K, 2)
+    slope_dzdxy: FloatArray  # (K, 2)
+    slope_var: FloatArray  # (K, 2)
+    slope_path_frac: FloatArray  # (K,)
+
+    def elevations(self, frac: float = 1.0, selection: LandmarkSelection = LandmarkSelection()) -> ElevationObs:
+        """Eq 63 elevation observations from the landmarks seen up to path fraction ``frac``."""
+        m = self.landmark_path_frac <= frac
+        return landmark_elevations(self.landmark_mean_m[m], self.landmark_cov_m2[m],
+                                   self.landmark_init_range_m[m], selection=selection)
+
+    def slopes(self, frac: float = 1.0, *, spacing_m: float = 5.0, radius_m: float = 2.5) -> SlopeObs:
+        """Grid-averaged slope observations from the samples made up to path fraction ``frac``."""
+        m = self.slope_path_frac <= frac
+        return grid_slopes(self.slope_xy_m[m], self.slope_dzdxy[m], self.slope_var[m],
+                           spacing_m=spacing_m, radius_m=radius_m)
+
+
+def synthesise_observations(
+    terrain: TrueTerrain,
+    path: FloatArray,
+    bounds: tuple[float, float, float, float],
+    rng: np.random.Generator,
+    *,
+    landmarks: LandmarkSynthesis = LandmarkSynthesis(),
+    slopes: SlopeSynthesis = SlopeSynthesis(),
+) -> SyntheticObservations:
+    """Landmark estimates and slope samples along ``path`` from the true terrain (see module notes)."""
+    xmin, xmax, ymin, ymax = bounds
+    seg = np.hypot(*np.diff(path, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    total = s[-1]
+    heading = _headings(path)
+
+    def rover_at(si: FloatArray) -> tuple[FloatArray, FloatArray]:
+        xy = np.column_stack([np.interp(si, s, path[:, 0]), np.interp(si, s, path[:, 1])])
+        h = np.interp(si, s, np.unwrap(heading))
+        return xy, h
+
+    def inside(p: FloatArray) -> NDArray[np.bool_]:
+        return (p[:, 0] > xmin) & (p[:, 0] < xmax) & (p[:, 1] > ymin) & (p[:, 1] < ymax)
+
+    # landmarks ------------------------------------------------------------------------------------------
+    lm = landmarks
+    n = lm.n_candidates
+    si = np.sort(rng.uniform(0.0, total, n))
+    rover, h = rover_at(si)
+    r = np.exp(rng.uniform(math.log(lm.range_m[0]), math.log(lm.range_m[1]), n))
+    bearing = h + np.radians(rng.uniform(-lm.half_fov_deg, lm.half_fov_deg, n))
+    ray = np.column_stack([np.cos(bearing), np.sin(bearing)])
+    true_xy = rover + r[:, None] * ray
+    ok = inside(true_xy)
+    rover, r, ray, true_xy, si = rover[ok], r[ok], ray[ok], true_xy[ok], si[ok]
+    true_z = terrain.elevation(true_xy[:, 0], true_xy[:, 1])
+    # covariance in (along-ray, across-ray, up), rotated to ENU
+    sr, sc = lm.sigma_range_frac * r, lm.sigma_cross_frac * r
+    sz = lm.sigma_z_m[0] + lm.sigma_z_m[1] * r
+    rot = np.zeros((r.size, 3, 3))
+    rot[:, 0, 0], rot[:, 1, 0] = ray[:, 0], ray[:, 1]
+    rot[:, 0, 1], rot[:, 1, 1] = -ray[:, 1], ray[:, 0]
+    rot[:, 2, 2] = 1.0
+    local = np.zeros_like(rot)
+    local[:, 0, 0], local[:, 1, 1], local[:, 2, 2] = sr**2, sc**2, sz**2
+    cov = rot @ local @ np.swapaxes(rot, 1, 2)
+    err = np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.normal(size=(r.size, 3)))
+    mean = np.column_stack([true_xy, true_z]) + err
+
+    # slopes ------------------------------------------------------------------------------------------
+    sp = slopes
+    k = int(sp.samples_per_m * total)
+    ti = np.sort(rng.uniform(0.0, total, k))
+    rover_s, hs = rover_at(ti)
+    rs = rng.uniform(sp.range_m[0], sp.range_m[1], k)
+    bs = hs + np.radians(rng.uniform(-sp.half_fov_deg, sp.half_fov_deg, k))
+    pxy = rover_s + rs[:, None] * np.column_stack([np.cos(bs), np.sin(bs)])
+    ok = inside(pxy)
+    pxy, ti = pxy[ok], ti[ok]
+    grad = terrain.gradient(pxy[:, 0], pxy[:, 1])
+    # 2.3 deg on the slope angle of each component: tan-space std sigma / cos^2(theta)
+    theta = np.arctan(grad)
+    sig = np.radians(sp.sigma_deg) / np.cos(theta) ** 2
+    noisy = np.tan(theta + np.radians(sp.sigma_deg) * rng.normal(size=grad.shape))
+    return SyntheticObservations(
+        landmark_mean_m=mean,
+        landmark_cov_m2=cov,
+        landmark_init_range_m=r,
+        landmark_path_frac=si / total,
+        slope_xy_m=pxy,
+        slope_dzdxy=noisy,
+        slope_var=sig**2,
+        slope_path_frac=ti / total,
+    )
+
+
+# ----------------------------------------------------------------------------------------- experiment
+
+
+@dataclass(frozen=True)
+class TerrainEvalConfig:
+    """Settings of the Table 7 experiment (all lengths in metres)."""
+
+    preset: str = "undulating"
+    seed: int = 0
+    dem_path: str | None = None
+    dem_center_lat_deg: float | None = None
+    dem_center_lon_deg: float | None = None
+    site_size_m: float = 600.0
+    path_length_m: float = 540.0
+    fractions: tuple[float, ...] = (0.25, 0.5, 0.75, 1.0)
+    resolution_m: float = 2.0
+    solver: str = "scalable"
+    optimize: bool = True
+    initial_variance_m2: float = 10.0
+    initial_lengthscale_m: float = math.sqrt(315.0)
+    landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
+    slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
+    selection: LandmarkSelection = field(default_factory=LandmarkSelection)
+    sweep: bool = True
+    figures: bool = True
+
+
+def _load_site(cfg: TerrainEvalConfig):
+    if cfg.dem_path:
+        from arcticnav.sim.terrain import load_dem
+
+        site = load_dem(cfg.dem_path, center_lat_deg=cfg.dem_center_lat_deg, center_lon_deg=cfg.dem_center_lon_deg,
+                        size_m=cfg.site_size_m, cell_m=1.0)
+    else:
+        from arcticnav.sim.terrain import generate
+
+        site = generate(cfg.preset, seed=cfg.seed, size_m=cfg.site_size_m, cell_m=1.0)
+    return site.drivable
+
+
+def _score(pred: FloatArray, truth: FloatArray, mask: NDArray[np.bool_]) -> float:
+    ok = mask & np.isfinite(pred)
+    return float(np.sqrt(np.mean((pred[ok] - truth[ok]) ** 2))) if ok.any() else float("nan")
+
+
+def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None) -> tuple[TerrainGP, float]:
+    t0 = time.perf_counter()
+    gp = TerrainGP(SquaredExponential(cfg.initial_variance_m2, cfg.initial_lengthscale_m), solver=cfg.solver,
+                   domain=bounds)
+    gp.fit(elevations=elev, slopes=slopes, optimize=cfg.optimize)
+    return gp, time.perf_counter() - t0
+
+
+def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = None, **overrides: Any) -> dict:
+    """Thesis Table 7 / Figures 52-57: trimesh vs GP (landmarks) vs GP (landmarks + slopes).
+
+    Synthesises landmark and slope observations along an S-shaped ~540 m traverse on a 600 m x 600 m
+    site (a procedural preset, or a real DEM with ``dem_path``), builds the three maps from the data of
+    the first 25/50/75/100 % of the path, and scores them against the true terrain inside the landmarks'
+    convex hull and over the whole site. The GP's std map is checked for coverage (fraction of cells
+    whose error is within +-2 std).
+
+    Parameters
+    ----------
+    out_dir : path
+        Receives ``metrics.json``, ``config.json`` and the figures (``table7_<pct>.png``, ``truth.png``,
+        ``std_100.png``, ``hyperparameter_sweep.png``).
+    config : TerrainEvalConfig, optional
+    **overrides
+        Fields of :class:`TerrainEvalConfig`.
+
+    Returns
+    -------
+    dict
+        The metrics written to ``metrics.json``.
+    """
+    cfg = config or TerrainEvalConfig()
+    if overrides:
+        cfg = TerrainEvalConfig(**{**asdict_shallow(cfg), **overrides})
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(_jsonable(asdict(cfg)), indent=2))
+    terrain = _load_site(cfg)
+    xmin, xmax, ymin, ymax = terrain.bounds
+    bounds = (xmin, xmax, ymin, ymax)
+    rng = np.random.default_rng(cfg.seed)
+    path = s_path(bounds, length_m=cfg.path_length_m)
+    obs = synthesise_observations(terrain, path, bounds, rng, landmarks=cfg.landmarks, slopes=cfg.slopes)
+
+    from arcticnav.mapping.gp import grid_axes
+    from arcticnav.mapping.trimesh import TriMesh
+
+    gx, gy = grid_axes(bounds, cfg.resolution_m)
+    xx, yy = np.meshgrid(gx, gy)
+    cells = np.column_stack([xx.ravel(), yy.ravel()])
+    truth = terrain.elevation(xx, yy)
+    site_mask = np.ones_like(truth, dtype=bool)
+    rows: list[dict] = []
+    maps: dict[float, dict[str, Any]] = {}
+    for frac in cfg.fractions:
+        elev = obs.elevations(frac, cfg.selection)
+        slopes = obs.slopes(frac)
+        mesh = TriMesh.from_observations(elev)
+        hull_mask = mesh.contains(cells).reshape(truth.shape)
+        tri = mesh.predict_grid(bounds, cfg.resolution_m)
+        gp_l, t_l = _fit_gp(cfg, bounds, elev, None)
+        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes)
+        g_l = gp_l.predict_grid(bounds, cfg.resolution_m)
+        g_ls = gp_ls.predict_grid(bounds, cfg.resolution_m)
+        row = {"fraction": frac, "n_landmarks": len(elev), "n_slope_nodes": len(slopes),
+               "hull_area_frac": float(hull_mask.mean()),
+               "trimesh": {"rms_hull_m": _score(tri, truth, hull_mask)}}
+        for name, gp, grid, secs in (("gp_landmarks", gp_l, g_l, t_l), ("gp_landmarks_slopes", gp_ls, g_ls, t_ls)):
+            err = grid.mean - truth
+            row[name] = {
+                "rms_hull_m": _score(grid.mean, truth, hull_mask),
+                "rms_site_m": _score(grid.mean, truth, site_mask),
+                "coverage_2std": float(np.mean(np.abs(err) <= 2.0 * grid.std)),
+                "coverage_2std_hull": float(np.mean(np.abs(err[hull_mask]) <= 2.0 * grid.std[hull_mask])),
+                "variance_m2": gp.kernel_.variance, "lengthscale_m": gp.kernel_.lengthscale,
+                "elevation_noise_scale": gp.elevation_noise_scale_, "slope_noise_scale": gp.slope_noise_scale_,
+                "lml": gp.log_marginal_likelihood(), "fit_s": secs,
+            }
+        rows.append(row)
+        maps[frac] = {"trimesh": tri, "gp_l": g_l, "gp_ls": g_ls, "hull": mesh.hull(), "hull_mask": hull_mask}
+
+    first = rows[0]
+    checks = {
+        "slope_reduction_site_at_first": 1.0 - first["gp_landmarks_slopes"]["rms_site_m"]
+        / first["gp_landmarks"]["rms_site_m"],
+        "gp_vs_trimesh_hull_ratio_max": max(
+            max(r["gp_landmarks"]["rms_hull_m"], r["gp_landmarks_slopes"]["rms_hull_m"]) / r["trimesh"]["rms_hull_m"]
+            for r in rows),
+        "coverage_2std_range": [min(min(r["gp_landmarks"]["coverage_2std"], r["gp_landmarks_slopes"]["coverage_2std"])
+                                    for r in rows),
+                                max(max(r["gp_landmarks"]["coverage_2std"], r["gp_landmarks_slopes"]["coverage_2std"])
+                                    for r in rows)],
+    }
+    checks["pass_slope_reduction_ge_20pct"] = bool(checks["slope_reduction_site_at_first"] >= 0.2)
+    checks["pass_gp_hull_le_1p1_trimesh"] = bool(checks["gp_vs_trimesh_hull_ratio_max"] <= 1.1)
+    checks["pass_coverage_0p9_0p99"] = bool(0.9 <= checks["coverage_2std_range"][0]
+                                            and checks["coverage_2std_range"][1] <= 0.99)
+    # the two readings of the thesis's gamma = 315, on all the data
+    elev_all, slopes_all = obs.elevations(1.0, cfg.selection), obs.slopes(1.0)
+    readings = {}
+    for label, k in (("gamma_on_squared_distance_l17.7m", SquaredExponential.from_thesis(10.0, 315.0)),
+                     ("gamma_as_lengthscale_l315m", SquaredExponential(10.0, 315.0))):
+        gp = TerrainGP(k, solver=cfg.solver, domain=bounds).fit(elevations=elev_all, slopes=slopes_all)
+        readings[label] = {"lml": gp.log_marginal_likelihood(),
+                           "rms_site_m": _score(gp.predict_grid(bounds, cfg.resolution_m, return_std=False).mean,
+                                                truth, site_mask)}
+    metrics = {
+        "site": {"name": getattr(terrain, "name", cfg.preset), "bounds_m": list(bounds),
+                 "dem_path": cfg.dem_path, "truth_std_m": float(truth.std()),
+                 "path_length_m": float(np.sum(np.hypot(*np.diff(path, axis=0).T)))},
+        "table7": rows,
+        "checks": checks,
+        "thesis_gamma_readings": readings,
+    }
+    sweep = None
+    if cfg.sweep:
+        from arcticnav.mapping.hyperparameters import sweep_hyperparameters
+
+        elev_q = obs.elevations(cfg.fractions[0], cfg.selection)
+        coarse = grid_axes(bounds, 20.0)
+        cx, cy = np.meshgrid(*coarse)
+        cxy = np.column_stack([cx.ravel(), cy.ravel()])
+        sweep = sweep_hyperparameters(elev_q, None, np.geomspace(1.0, 1000.0, 7), np.geomspace(8.0, 400.0, 9),
+                                      truth_xy=cxy, truth_z=terrain.elevation(cxy[:, 0], cxy[:, 1]),
+                                      solver=cfg.solver, domain=bounds)
+        i, j = np.unravel_index(np.nanargmin(sweep.rms_m), sweep.rms_m.shape)
+        k, m = np.unravel_index(np.nanargmax(sweep.lml), sweep.lml.shape)
+        metrics["sweep"] = {"data": f"landmarks of the first {int(100 * cfg.fractions[0])} % of the path",
+                            "best_rms": {"variance_m2": float(sweep.variances_m2[i]),
+                                         "lengthscale_m": float(sweep.lengthscales_m[j]),
+                                         "rms_m": float(sweep.rms_m[i, j])},
+                            "best_lml": {"variance_m2": float(sweep.variances_m2[k]),
+                                         "lengthscale_m": float(sweep.lengthscales_m[m]),
+                                         "lml": float(sweep.lml[k, m])}}
+    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2))
+    if cfg.figures:
+        plot_terrain_eval(out, bounds, truth, path, obs, maps, rows)
+        if sweep is not None:
+            plot_hyperparameter_sweep(sweep, out / "hyperparameter_sweep.png")
+    return metrics
+
+
+def asdict_shallow(cfg: TerrainEvalConfig) -> dict:
+    """Field values of a config without recursing into nested dataclasses."""
+    return {f: getattr(cfg, f) for f in cfg.__dataclass_fields__}
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x
+
+
+# ------------------------------------------------------------------------------------------- figures
+
+
+def plot_hyperparameter_sweep(sweep: Any, path: str | Path) -> None:
+    """Figure 52: contour of the map error (and the likelihood) over alpha and gamma = l^2."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2 if sweep.rms_m is not None else 1, figsize=(11, 4.5), squeeze=False)
+    gamma = sweep.lengthscales_m**2
+    panels = [("log marginal likelihood (eq 75) [nats]", sweep.lml)]
+    if sweep.rms_m is not None:
+        panels.insert(0, ("RMS map error [m]", sweep.rms_m))
+    for ax, (title, val) in zip(axes[0], panels):
+        v = np.where(np.isfinite(val), val, np.nan)
+        if "likelihood" in title:
+            top = np.nanmax(v)
+            v = np.maximum(v, top - 5000.0)
+        cs = ax.contourf(gamma, sweep.variances_m2, v, levels=20, cmap="viridis")
+        fig.colorbar(cs, ax=ax)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("gamma = l^2 [m^2] (eq 51)")
+        ax.set_ylabel("alpha [m^2]")
+        ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_terrain_eval(out: Path, bounds, truth: FloatArray, path: FloatArray, obs: SyntheticObservations,
+                      maps: dict, rows: list[dict]) -> None:
+    """Figures 53-57: reconstructions and error maps per path fraction, the truth, the std map."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    extent = (bounds[0], bounds[1], bounds[2], bounds[3])
+    vmin, vmax = float(np.nanmin(truth)), float(np.nanmax(truth))
+    for frac, m in maps.items():
+        n_path = max(2, int(round(frac * (len(path) - 1))) + 1)
+        fig, axes = plt.subplots(2, 3, figsize=(15, 9.5))
+        for col, (name, grid) in enumerate((("trimesh", m["trimesh"]), ("GP landmarks", m["gp_l"].mean),
+                                            ("GP landmarks + slopes", m["gp_ls"].mean))):
+            for r, (img, cmap, lims) in enumerate(((grid, "terrain", (vmin, vmax)),
+                                                   (grid - truth, "RdBu_r", (-20.0, 20.0)))):
+                ax = axes[r, col]
+                im = ax.imshow(img, extent=extent, origin="upper", cmap=cmap, vmin=lims[0], vmax=lims[1])
+                ax.plot(path[:n_path, 0], path[:n_path, 1], "k-", lw=1.5)
+                hull = np.vstack([m["hull"], m["hull"][:1]])
+                ax.plot(hull[:, 0], hull[:, 1], "k--", lw=1.0)
+                ax.set_title(f"{name}: {'elevation' if r == 0 else 'error'} [m]")
+                fig.colorbar(im, ax=ax, shrink=0.8)
+        fig.suptitle(f"Terrain reconstruction from the first {int(round(100 * frac))} % of the traverse "
+                     "(thesis Figures 53-56)")
+        fig.tight_layout()
+        fig.savefig(out / f"table7_{int(round(100 * frac)):03d}.png", dpi=90)
+        plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6.5, 5.5))
+    im = ax.imshow(truth, extent=extent, origin="upper", cmap="terrain")
+    ax.plot(path[:, 0], path[:, 1], "k-", lw=1.5)
+    ax.set_title("Ground-truth elevation [m] (thesis Figure 57)")
+    fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    fig.savefig(out / "truth.png", dpi=90)
+    plt.close(fig)
+    last = maps[max(maps)]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    for ax, (name, g) in zip(axes, (("GP landmarks", last["gp_l"]), ("GP landmarks + slopes", last["gp_ls"]))):
+        im = ax.imshow(g.std, extent=extent, origin="upper", cmap="magma")
+        ax.plot(path[:, 0], path[:, 1], "c-", lw=1.0)
+        ax.set_title(f"{name}: posterior std [m]")
+        fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    fig.savefig(out / "std_100.png", dpi=90)
+    plt.close(fig)

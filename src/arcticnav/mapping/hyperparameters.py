@@ -1,0 +1,327 @@
+"""GP hyperparameters: maximum log marginal likelihood (thesis eq 75) and the grid sweep of Figure 52.
+
+The free parameters are the SE variance alpha, the length scale l (eq 51) and two noise scales that
+multiply the given elevation and slope variances (eq 62). The mean surface is fitted to the elevations
+once and held fixed (it does not depend on these parameters).
+
+Reading of the thesis's gamma: eq 51 puts ``Gamma = diag(1/gamma)`` on the *squared* distance, so gamma =
+315 is l = sqrt(315) = 17.7 m (the reading used by default, :meth:`SquaredExponential.from_thesis`); read
+as a length scale it would be l = 315 m. The thesis's text ("length scales in the tens to hundreds of
+meters", a map that predicts a hill 300 m away) fits either; :func:`fit_hyperparameters` lets the data
+decide, and the terrain evaluation reports the likelihood of both readings.
+
+For the scalable solver the likelihood and its gradient are evaluated in the reduced-rank form
+(``log|K| = log|D| + log|A|``, ``y^T K^-1 y = y^T D^-1 y - b^T A^-1 b``) from kernel-independent
+statistics ``Phi^T D^-1 Phi`` built once per basis; the basis is re-sized when the length scale leaves
+the range it was built for. The exact solver's likelihood is the dense Cholesky one, with
+finite-difference gradients (small problems only).
+
+Pure functions; no plotting here (see ``arcticnav.eval.terrain.plot_hyperparameter_sweep``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import optimize
+from scipy.linalg import lapack
+
+from arcticnav.mapping.gp import (
+    ElevationObs,
+    HilbertBasis,
+    SlopeObs,
+    SquaredExponential,
+    TerrainGP,
+    _design,
+    _exact_fit,
+    _fit_mean,
+    _hilbert_stats,
+    _HilbertStats,
+    _residuals,
+)
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["HyperparameterFit", "HyperparameterSweep", "fit_hyperparameters", "sweep_hyperparameters",
+           "reduced_rank_lml"]
+
+
+@dataclass(frozen=True)
+class HyperparameterFit:
+    """Result of :func:`fit_hyperparameters`.
+
+    Attributes
+    ----------
+    kernel : SquaredExponential
+        Fitted variance [m^2] and length scale [m].
+    elevation_noise_scale, slope_noise_scale : float
+        Fitted multipliers of the given noise variances.
+    lml : float
+        Log marginal likelihood at the optimum (eq 75) [nats].
+    n_evaluations : int
+        Likelihood evaluations.
+    success : bool
+    message : str
+    """
+
+    kernel: SquaredExponential
+    elevation_noise_scale: float
+    slope_noise_scale: float
+    lml: float
+    n_evaluations: int
+    success: bool
+    message: str
+
+
+def reduced_rank_lml(
+    stats_e: _HilbertStats,
+    stats_d: _HilbertStats,
+    basis: HilbertBasis,
+    log_params: FloatArray,
+    *,
+    gradient: bool = True,
+) -> tuple[float, FloatArray | None]:
+    """Eq 75 in reduced-rank form and its gradient in ``(log alpha, log l, log s_e, log s_d)``.
+
+    With ``A = I + S^1/2 P S^1/2``, ``P = G_e / s_e + G_d / s_d``, ``b = S^1/2 r``, ``beta = A^-1 b``::
+
+        d lml / d log S_j = -1/2 (1 - (A^-1)_jj - beta_j^2)
+        d lml / d log s_e = -1/2 (n_e - tr(A^-1 S^1/2 G_e S^1/2) / s_e
+                                  - yy_e / s_e + 2 m^T r_e / s_e - m^T G_e m / s_e),   m = S^1/2 beta
+
+    and ``d log S_j / d log alpha = 1``, ``d log S_j / d log l = 2 - l^2 |omega_j|^2`` (SE spectrum).
+    """
+    log_a, log_l, log_se, log_sd = (float(v) for v in log_params)
+    kernel = SquaredExponential(math.exp(log_a), math.exp(log_l))
+    se, sd = math.exp(log_se), math.exp(log_sd)
+    s = basis.prior_weights(kernel)
+    sq = np.sqrt(s)
+    p = stats_e.gram / se
+    if stats_d.n:
+        p = p + stats_d.gram / sd
+    a = p * sq[:, None]
+    a *= sq[None, :]
+    a[np.diag_indices_from(a)] += 1.0
+    r = stats_e.rhs / se + stats_d.rhs / sd
+    b = sq * r
+    chol, info = lapack.dpotrf(a.T, lower=1, clean=1, overwrite_a=1)
+    if info != 0:
+        return -np.inf, (np.zeros(4) if gradient else None)
+    beta = lapack.dpotrs(chol, b, lower=1)[0]
+    n = stats_e.n + stats_d.n
+    yy = stats_e.yy / se + stats_d.yy / sd
+    logdet_d = stats_e.logdet + stats_e.n * log_se + stats_d.logdet + stats_d.n * log_sd
+    logdet_a = 2.0 * float(np.sum(np.log(np.diag(chol))))
+    lml = -0.5 * (yy - float(b @ beta)) - 0.5 * (logdet_a + logdet_d) - 0.5 * n * math.log(2.0 * math.pi)
+    if not gradient:
+        return lml, None
+    ainv, info = lapack.dpotri(chol, lower=1)
+    ainv = ainv + ainv.T
+    ainv[np.diag_indices_from(ainv)] *= 0.5
+    dls = -0.5 * (1.0 - np.diag(ainv) - beta**2)  # d lml / d log S_j
+    wx, wy = basis.frequencies(0), basis.frequencies(1)
+    omega2 = (wx[:, None] ** 2 + wy[None, :] ** 2).ravel()
+    l2 = kernel.lengthscale**2
+    g_a = float(np.sum(dls))
+    g_l = float(dls @ (2.0 - l2 * omega2))
+    c = ainv * sq[:, None]
+    c *= sq[None, :]  # C = S^1/2 A^-1 S^1/2
+    m = sq * beta
+
+    def noise_grad(stats: _HilbertStats, scale: float) -> float:
+        if stats.n == 0:
+            return 0.0
+        tr = float(np.sum(c * stats.gram))
+        d_logdet = stats.n - tr / scale
+        d_quad = -stats.yy / scale + 2.0 * float(m @ stats.rhs) / scale - float(m @ stats.gram @ m) / scale
+        return -0.5 * (d_quad + d_logdet)
+
+    return lml, np.array([g_a, g_l, noise_grad(stats_e, se), noise_grad(stats_d, sd)])
+
+
+def _initial_variance(elevations: ElevationObs | None, mean: str) -> float:
+    if elevations is None or len(elevations) < 2:
+        return 1.0
+    return max(float(np.var(elevations.z)), 1e-2)
+
+
+def fit_hyperparameters(
+    elevations: ElevationObs | None = None,
+    slopes: SlopeObs | None = None,
+    *,
+    kernel: SquaredExponential | None = None,
+    mean: str = "plane",
+    solver: str = "scalable",
+    elevation_noise_scale: float = 1.0,
+    slope_noise_scale: float = 1.0,
+    fit_noise: bool = True,
+    lengthscale_bounds_m: tuple[float, float] = (1.0, 5000.0),
+    variance_bounds_m2: tuple[float, float] = (1e-4, 1e7),
+    noise_scale_bounds: tuple[float, float] = (1e-3, 1e3),
+    basis_factor: float = 3.5,
+    margin_lengthscales: float = 2.5,
+    range_factor: float = 1.3,
+    max_rounds: int = 6,
+    max_iter: int = 60,
+) -> HyperparameterFit:
+    """Maximise the log marginal likelihood (eq 75) over variance, length scale and noise scales.
+
+    Parameters
+    ----------
+    elevations, slopes : ElevationObs, SlopeObs
+        The observations (at least one).
+    kernel : SquaredExponential, optional
+        Starting point; default: variance of the elevations, l = 17.7 m.
+    mean : {"plane", "constant", "zero"}
+        Mean surface (fixed during the fit).
+    solver : {"scalable", "exact"}
+        Likelihood evaluation: reduced-rank with analytic gradients (any size) or dense Cholesky with
+        finite-difference gradients (a few thousand rows at most).
+    elevation_noise_scale, slope_noise_scale : float
+        Starting noise scales (kept fixed if ``fit_noise`` is False).
+    lengthscale_bounds_m, variance_bounds_m2, noise_scale_bounds : (low, high)
+        Search box.
+    basis_factor, margin_lengthscales :
+        Reduced-rank basis for the fit (coarser than for the map: the likelihood's optimum is insensitive
+        to the highest, truncated frequencies).
+    range_factor : float
+        Each round searches ``l`` within ``[l_c / range_factor, l_c * range_factor]`` on a basis built for
+        that range; a round that ends on a range edge starts another one there.
+    max_rounds, max_iter : int
+
+    Returns
+    -------
+    HyperparameterFit
+    """
+    design = _design(elevations, slopes)
+    if kernel is None:
+        kernel = SquaredExponential(_initial_variance(elevations, mean), math.sqrt(315.0))
+    mean_fn = _fit_mean(design, mean)
+    y = _residuals(design, mean_fn)
+    lo = np.log([variance_bounds_m2[0], lengthscale_bounds_m[0], noise_scale_bounds[0], noise_scale_bounds[0]])
+    hi = np.log([variance_bounds_m2[1], lengthscale_bounds_m[1], noise_scale_bounds[1], noise_scale_bounds[1]])
+    x0 = np.log([kernel.variance, kernel.lengthscale, elevation_noise_scale, slope_noise_scale])
+    x0 = np.clip(x0, lo, hi)
+    free = np.array([True, True, fit_noise and design.n_e > 0, fit_noise and design.n_d > 0])
+
+    if solver == "exact":
+        def negative(xf: FloatArray) -> float:
+            x = x0.copy()
+            x[free] = xf
+            k = SquaredExponential(math.exp(x[0]), math.exp(x[1]))
+            try:
+                post = _exact_fit(design, k, mean_fn, math.exp(x[2]), math.exp(x[3]), 1e-8)
+            except np.linalg.LinAlgError:
+                return 1e300
+            return -post.lml
+
+        res = optimize.minimize(negative, x0[free], method="L-BFGS-B", bounds=list(zip(lo[free], hi[free])),
+                                options={"maxiter": max_iter})
+        x = x0.copy()
+        x[free] = res.x
+        return HyperparameterFit(SquaredExponential(math.exp(x[0]), math.exp(x[1])), math.exp(x[2]),
+                                 math.exp(x[3]), float(-res.fun), int(res.nfev), bool(res.success),
+                                 str(res.message))
+    if solver != "scalable":
+        raise ValueError(f"solver must be 'exact' or 'scalable', got {solver!r}")
+
+    region = design.bounds()
+    n_eval = 0
+    x = x0.copy()
+    lml = -np.inf
+    success, message = False, "no round run"
+    for _round in range(max_rounds):
+        lc = math.exp(x[1])
+        l_lo = max(lc / range_factor, math.exp(lo[1]))
+        l_hi = min(lc * range_factor, math.exp(hi[1]))
+        basis = HilbertBasis.for_region(region, l_lo, basis_factor=basis_factor,
+                                        margin_lengthscales=margin_lengthscales * l_hi / l_lo,
+                                        max_basis=9000)
+        stats_e = _hilbert_stats(basis, design.xy_e, None, y[: design.n_e], design.var_e)
+        stats_d = _hilbert_stats(basis, design.xy_d, design.u_d, y[design.n_e:], design.var_d)
+        bounds = list(zip(lo, hi))
+        bounds[1] = (math.log(l_lo), math.log(l_hi))
+
+        def negative(xf: FloatArray, stats_e=stats_e, stats_d=stats_d, basis=basis) -> tuple[float, FloatArray]:
+            nonlocal n_eval
+            n_eval += 1
+            xx = x.copy()
+            xx[free] = xf
+            value, grad = reduced_rank_lml(stats_e, stats_d, basis, xx)
+            if not np.isfinite(value):
+                return 1e300, np.zeros(int(free.sum()))
+            return -value, -grad[free]
+
+        fb = [b for b, f in zip(bounds, free) if f]
+        start = np.clip(x[free], [b[0] for b in fb], [b[1] for b in fb])
+        res = optimize.minimize(negative, start, jac=True, method="L-BFGS-B", bounds=fb,
+                                options={"maxiter": max_iter})
+        x[free] = res.x
+        lml, success, message = float(-res.fun), bool(res.success), str(res.message)
+        at_low = res.x[1] <= math.log(l_lo) + 0.01 and l_lo > math.exp(lo[1]) * 1.0001
+        at_high = res.x[1] >= math.log(l_hi) - 0.01 and l_hi < math.exp(hi[1]) * 0.9999
+        if not (at_low or at_high):
+            break
+    else:
+        message = f"length scale still on the edge of the search range after {max_rounds} rounds"
+    return HyperparameterFit(SquaredExponential(math.exp(x[0]), math.exp(x[1])), math.exp(x[2]),
+                             math.exp(x[3]), lml, n_eval, success, message)
+
+
+@dataclass(frozen=True)
+class HyperparameterSweep:
+    """The thesis's Figure 52 grid: likelihood and (with a truth) map error over (alpha, l).
+
+    Attributes
+    ----------
+    variances_m2 : (A,) alpha values [m^2]
+    lengthscales_m : (L,) length scales [m] (gamma = l^2 in eq 51)
+    lml : (A, L) log marginal likelihood [nats]
+    rms_m : (A, L) RMS of the map mean against the truth [m], or None
+    """
+
+    variances_m2: FloatArray
+    lengthscales_m: FloatArray
+    lml: FloatArray
+    rms_m: FloatArray | None
+
+
+def sweep_hyperparameters(
+    elevations: ElevationObs | None,
+    slopes: SlopeObs | None,
+    variances_m2: FloatArray,
+    lengthscales_m: FloatArray,
+    *,
+    truth_xy: FloatArray | None = None,
+    truth_z: FloatArray | None = None,
+    mean: str = "plane",
+    solver: str = "exact",
+    domain: tuple[float, float, float, float] | None = None,
+) -> HyperparameterSweep:
+    """Fit the map at every (alpha, l) of a grid; record eq 75 and, given a truth, the RMS error.
+
+    Parameters
+    ----------
+    elevations, slopes : observations
+    variances_m2 : (A,) array_like
+    lengthscales_m : (L,) array_like
+    truth_xy : (Q, 2), truth_z : (Q,), optional
+        Points and true elevations to score the map mean on (Figure 52 plots this error).
+    mean, solver, domain : as in :class:`TerrainGP`.
+    """
+    va = np.asarray(variances_m2, dtype=np.float64)
+    ls = np.asarray(lengthscales_m, dtype=np.float64)
+    lml = np.empty((va.size, ls.size))
+    rms = None if truth_xy is None else np.empty((va.size, ls.size))
+    for i, a in enumerate(va):
+        for j, l in enumerate(ls):
+            gp = TerrainGP(SquaredExponential(float(a), float(l)), mean=mean, solver=solver, domain=domain)
+            gp.fit(elevations=elevations, slopes=slopes)
+            lml[i, j] = gp.log_marginal_likelihood()
+            if rms is not None:
+                m, _ = gp.predict(truth_xy, return_std=False)
+                rms[i, j] = float(np.sqrt(np.mean((m - np.asarray(truth_z)) ** 2)))
+    return HyperparameterSweep(va, ls, lml, rms)
