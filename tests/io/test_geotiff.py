@@ -100,7 +100,23 @@ def test_bad_inputs_name_the_file(tmp_path: Path) -> None:
     assert "\n" not in str(exc.value)
 
 
-def test_read_dem_masks_nodata() -> None:
+def test_unwritable_output_is_one_clear_line(tmp_path: Path) -> None:
+    target = tmp_path / "no_such_dir" / "terrain.tif"
+    with pytest.raises(ValueError, match="cannot write") as exc:
+        write_terrain_tif(Terrain.plane(dzdx=0.0, dzdy=0.0, size_m=10.0, cell_m=1.0), target)
+    assert "terrain.tif" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_read_dem_keeps_georeferencing_and_masks_nodata(tmp_path: Path) -> None:
     dem = read_dem(CROP)
     assert dem.values_m.shape == (64, 64) and np.isfinite(dem.values_m).all()
     assert dem.crs.to_epsg() == 32607 and dem.transform.a == 20.0
+    with rasterio.open(CROP) as src:
+        profile = src.profile | {"dtype": "int16", "nodata": -9999}
+        values = np.round(src.read(1)).astype(np.int16)
+    values[3, 4], values[5, 6] = -9999, -32768  # file nodata and an SRTM void
+    with rasterio.open(tmp_path / "voids.tif", "w", **profile) as dst:
+        dst.write(values, 1)
+    dem = read_dem(tmp_path / "voids.tif")
+    assert np.isnan(dem.values_m[3, 4]) and np.isnan(dem.values_m[5, 6])
+    assert np.isfinite(dem.values_m).sum() == 64 * 64 - 2

@@ -111,3 +111,34 @@ def test_sweep_error_is_smallest_near_the_truth(prior_draw):
     assert sweep.lengthscales_m[j] == 20.0
     i, j = np.unravel_index(np.argmax(sweep.lml), sweep.lml.shape)
     assert sweep.lengthscales_m[j] == 20.0
+
+
+def test_sum_kernel_gradient_equals_finite_differences(prior_draw):
+    elev, slopes = prior_draw
+    design = _design(elev, slopes)
+    y = _residuals(design, _fit_mean(design, "plane"))
+    basis = HilbertBasis.for_region(design.bounds(), 12.0, margin_m=100.0)
+    se = _hilbert_stats(basis, design.xy_e, None, y[: design.n_e], design.var_e)
+    sd = _hilbert_stats(basis, design.xy_d, design.u_d, y[design.n_e:], design.var_d)
+    x = np.log([5.0, 18.0, 20.0, 90.0, 1.3, 0.8])
+    _, grad = reduced_rank_lml(se, sd, basis, x)
+    h = 1e-5
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = h
+        fd = (reduced_rank_lml(se, sd, basis, x + e, gradient=False)[0]
+              - reduced_rank_lml(se, sd, basis, x - e, gradient=False)[0]) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-4)
+
+
+def test_sum_kernel_solvers_agree(prior_draw):
+    elev, slopes = prior_draw
+    k = SquaredExponential(6.0, 20.0) + SquaredExponential(30.0, 120.0)
+    ex = TerrainGP(k).fit(elevations=elev, slopes=slopes)
+    sc = TerrainGP(k, solver="scalable", domain=(0, 160, 0, 160)).fit(elevations=elev, slopes=slopes)
+    q = np.random.default_rng(3).uniform(0, 160, (200, 2))
+    m1, s1 = ex.predict(q)
+    m2, s2 = sc.predict(q)
+    assert np.sqrt(np.mean((m1 - m2) ** 2)) < 0.02
+    assert np.max(np.abs(s1 - s2)) < 0.02
+    assert sc.log_marginal_likelihood() == pytest.approx(ex.log_marginal_likelihood(), abs=1.0)

@@ -65,7 +65,11 @@ def test_flat_plane_horizon_matches_analytic_and_slope_is_zero():
     assert np.all(np.isfinite(measured_boundary))
     assert np.max(np.abs(measured_boundary - analytic_boundary)) <= 1.0
     assert np.nanmax(np.abs(truth.slope_deg)) < 1e-6
-    assert not truth.sky_mask.any()  # the low background fills everything above the ground
+    # Sky (the skybox) appears only above the horizontal direction, never where the ground is.
+    assert not np.any(truth.sky_mask & truth.ground_mask)
+    horizontal_row = world.camera.cy_px - world.camera.fy_px * np.tan(np.radians(CAMERA.pitch_down_deg))
+    rows = np.nonzero(truth.sky_mask.any(axis=1))[0]
+    assert rows.size and rows.max() < horizontal_row
     assert np.all(np.isnan(truth.slope_deg[~truth.ground_mask]))
 
 

@@ -90,6 +90,10 @@ def write_terrain_tif(
     terrain : the terrain; its surface grid, if any, becomes band 2.
     path : output file.
     dtype : sample type; float32 (DESIGN.md) rounds elevations to ~1e-7 relative, float64 is lossless.
+
+    Raises
+    ------
+    ValueError (one line naming the file) if it cannot be written.
     """
     import rasterio
     from rasterio.crs import CRS as RioCRS
@@ -110,14 +114,19 @@ def write_terrain_tif(
     o = terrain.origin
     tags = dict(zip(_TAGS, map(repr, (o.lat_deg, o.lon_deg, o.alt_m, terrain.x0_m, terrain.y0_m, c))))
     tmp = path.with_name(f".{path.name}.tmp")
-    with rasterio.open(tmp, "w", **profile) as ds:
-        for k, band in enumerate(bands, start=1):
-            ds.write(band[::-1].astype(dtype), k)
-        ds.set_band_description(1, "elevation_m")
-        if len(bands) == 2:
-            ds.set_band_description(2, "surface (0 snow, 1 ice, 2 water)")
-        ds.update_tags(ARCTICNAV_NAME=terrain.name, **{f"ARCTICNAV_{k}": v for k, v in tags.items()})
-    os.replace(tmp, path)
+    try:
+        with rasterio.open(tmp, "w", **profile) as ds:
+            for k, band in enumerate(bands, start=1):
+                ds.write(band[::-1].astype(dtype), k)  # GeoTIFF rows run north -> south
+            ds.set_band_description(1, "elevation_m")
+            if len(bands) == 2:
+                ds.set_band_description(2, "surface (0 snow, 1 ice, 2 water)")
+            ds.update_tags(ARCTICNAV_NAME=terrain.name, **{f"ARCTICNAV_{k}": v for k, v in tags.items()})
+        os.replace(tmp, path)
+    except OSError as exc:  # rasterio's errors are OSErrors too
+        tmp.unlink(missing_ok=True)
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"cannot write {path}: {reason}") from exc
 
 
 def read_terrain_tif(path: str | Path) -> Terrain:

@@ -10,8 +10,9 @@ from arcticnav.mapping.gp import (
     GridPrediction,
     SlopeObs,
     SquaredExponential,
+    SumKernel,
     TerrainGP,
     grid_axes,
 )
 
-__all__ = ["ElevationObs", "GridPrediction", "SlopeObs", "SquaredExponential", "TerrainGP", "grid_axes"]
+__all__ = ["ElevationObs", "GridPrediction", "SlopeObs", "SquaredExponential", "SumKernel", "TerrainGP", "grid_axes"]

@@ -60,6 +60,7 @@ SolverKind = Literal["exact", "scalable"]
 __all__ = [
     "KERNEL_EXP_CLAMP",
     "SquaredExponential",
+    "SumKernel",
     "ElevationObs",
     "SlopeObs",
     "GridPrediction",
@@ -112,6 +113,22 @@ class SquaredExponential:
         """Prior variance of a directional derivative, ``alpha / l^2`` [(m/m)^2]."""
         return self.variance / self.lengthscale**2
 
+    @property
+    def parts(self) -> tuple[SquaredExponential, ...]:
+        """The SE terms of the covariance (one here; several for a :class:`SumKernel`)."""
+        return (self,)
+
+    @property
+    def min_lengthscale(self) -> float:
+        return self.lengthscale
+
+    @property
+    def max_lengthscale(self) -> float:
+        return self.lengthscale
+
+    def __add__(self, other: SquaredExponential | SumKernel) -> SumKernel:
+        return SumKernel(self.parts + other.parts)
+
     def __call__(self, xy_a: ArrayLike, xy_b: ArrayLike) -> FloatArray:
         """Elevation-elevation covariance matrix (eq 51), (Na, Nb) in m^2."""
         return covariance(self, xy_a, xy_b)
@@ -126,6 +143,49 @@ class SquaredExponential:
         return math.sqrt(2.0 * math.pi) * l * np.exp(-0.5 * (l * w) ** 2)
 
 
+@dataclass(frozen=True)
+class SumKernel:
+    """Sum of squared-exponential terms, e.g. a short and a long length scale: ``k = sum_i k_i``.
+
+    Derivative covariances, spectral densities and the likelihood are sums over the terms. Build it as
+    ``SquaredExponential(a1, l1) + SquaredExponential(a2, l2)``.
+    """
+
+    parts: tuple[SquaredExponential, ...]
+
+    def __post_init__(self) -> None:
+        parts = tuple(self.parts)
+        if not parts or not all(isinstance(p, SquaredExponential) for p in parts):
+            raise ValueError("SumKernel needs one or more SquaredExponential terms")
+        object.__setattr__(self, "parts", parts)
+
+    @property
+    def variance(self) -> float:
+        """Total prior variance [m^2]."""
+        return float(sum(p.variance for p in self.parts))
+
+    @property
+    def slope_variance(self) -> float:
+        return float(sum(p.slope_variance for p in self.parts))
+
+    @property
+    def min_lengthscale(self) -> float:
+        return min(p.lengthscale for p in self.parts)
+
+    @property
+    def max_lengthscale(self) -> float:
+        return max(p.lengthscale for p in self.parts)
+
+    def __add__(self, other: SquaredExponential | SumKernel) -> SumKernel:
+        return SumKernel(self.parts + other.parts)
+
+    def __call__(self, xy_a: ArrayLike, xy_b: ArrayLike) -> FloatArray:
+        return covariance(self, xy_a, xy_b)
+
+
+Kernel = SquaredExponential | SumKernel
+
+
 def _clamped_exp(sq_dist: FloatArray, lengthscale: float) -> FloatArray:
     """``exp(-d^2 / (2 l^2))`` with exponents above :data:`KERNEL_EXP_CLAMP` set to 0 (in place)."""
     q = sq_dist
@@ -138,7 +198,7 @@ def _clamped_exp(sq_dist: FloatArray, lengthscale: float) -> FloatArray:
 
 
 def _cov_block(
-    kernel: SquaredExponential,
+    kernel: Kernel,
     xy_a: FloatArray,
     u_a: FloatArray | None,
     xy_b: FloatArray,
@@ -150,6 +210,17 @@ def _cov_block(
     """
     dx = xy_a[:, 0:1] - xy_b[None, :, 0]
     dy = xy_a[:, 1:2] - xy_b[None, :, 1]
+    if len(kernel.parts) > 1:
+        out = _cov_block_se(kernel.parts[0], dx, dy, u_a, u_b)
+        for part in kernel.parts[1:]:
+            out += _cov_block_se(part, dx, dy, u_a, u_b)
+        return out
+    return _cov_block_se(kernel.parts[0], dx, dy, u_a, u_b)
+
+
+def _cov_block_se(kernel: SquaredExponential, dx: FloatArray, dy: FloatArray, u_a: FloatArray | None,
+                  u_b: FloatArray | None) -> FloatArray:
+    """One SE term of :func:`_cov_block` given the coordinate differences ``dx, dy`` (Na, Nb)."""
     k = _clamped_exp(dx * dx + dy * dy, kernel.lengthscale)
     k *= kernel.variance
     inv_l2 = 1.0 / kernel.lengthscale**2
@@ -183,7 +254,7 @@ def _cov_block(
 
 
 def covariance(
-    kernel: SquaredExponential,
+    kernel: Kernel,
     xy_a: ArrayLike,
     xy_b: ArrayLike,
     *,
@@ -194,7 +265,7 @@ def covariance(
 
     Parameters
     ----------
-    kernel : SquaredExponential
+    kernel : SquaredExponential or SumKernel
     xy_a, xy_b : (Na, 2), (Nb, 2) array_like
         World x, y [m].
     direction_a, direction_b : (Na, 2), (Nb, 2) array_like or None
@@ -564,7 +635,7 @@ def _back_solve(l: FloatArray, b: FloatArray, block: int = 1024) -> FloatArray:
     return x
 
 
-def _exact_covariance(design: _Design, kernel: SquaredExponential, scale_e: float, scale_d: float,
+def _exact_covariance(design: _Design, kernel: Kernel, scale_e: float, scale_d: float,
                       jitter: float, block: int = 1024) -> FloatArray:
     """Lower triangle of the full noisy covariance (eq 62, blocks of eqs 51, 59-61), (n, n)."""
     n_e, n = design.n_e, design.n
@@ -597,7 +668,7 @@ def _exact_covariance(design: _Design, kernel: SquaredExponential, scale_e: floa
 @dataclass(frozen=True)
 class _ExactPosterior:
     design: _Design
-    kernel: SquaredExponential
+    kernel: Kernel
     mean: _Mean
     chol: FloatArray  # (n, n) lower triangle valid
     alpha: FloatArray  # (n,) K^-1 (y - mu)
@@ -611,7 +682,7 @@ def _residuals(design: _Design, mean: _Mean) -> FloatArray:
     return np.concatenate([re, rd])
 
 
-def _exact_fit(design: _Design, kernel: SquaredExponential, mean: _Mean, scale_e: float, scale_d: float,
+def _exact_fit(design: _Design, kernel: Kernel, mean: _Mean, scale_e: float, scale_d: float,
                jitter: float, block: int = 1024) -> _ExactPosterior:
     y = _residuals(design, mean)
     jit = jitter
@@ -633,7 +704,7 @@ def _exact_fit(design: _Design, kernel: SquaredExponential, mean: _Mean, scale_e
     return _ExactPosterior(design, kernel, mean, l, alpha, lml, jit)
 
 
-def _cross_cov(post_kernel: SquaredExponential, design: _Design, xq: FloatArray,
+def _cross_cov(post_kernel: Kernel, design: _Design, xq: FloatArray,
                select: NDArray[np.bool_] | None = None) -> tuple[FloatArray, NDArray[np.intp]]:
     """Covariance between query values and (a subset of) the observation rows: (Q, n_sel)."""
     n_e = design.n_e
@@ -659,9 +730,9 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
     mean = post.mean(xq)
     std = np.empty(q) if return_std else None
     xy_obs = np.concatenate([design.xy_e, design.xy_d])
-    radius = kernel.lengthscale * math.sqrt(2.0 * KERNEL_EXP_CLAMP)
+    radius = kernel.max_lengthscale * math.sqrt(2.0 * KERNEL_EXP_CLAMP)
     # spatial tiles of queries so that each sees only nearby observations
-    tile = max(2.0 * kernel.lengthscale, 1e-6)
+    tile = max(2.0 * kernel.min_lengthscale, 1e-6)
     key = np.floor((xq - xq.min(0)) / tile).astype(np.int64)
     order = np.lexsort((key[:, 1], key[:, 0]))
     for c0 in range(0, q, chunk):
@@ -703,7 +774,7 @@ class HilbertBasis:
     @classmethod
     def for_region(cls, bounds: tuple[float, float, float, float], lengthscale: float, *,
                    basis_factor: float = 4.5, margin_lengthscales: float = 2.5,
-                   max_basis: int = 6400) -> HilbertBasis:
+                   max_basis: int = 6400, margin_m: float | None = None) -> HilbertBasis:
         """A basis whose box covers ``bounds`` plus a margin, sized for ``lengthscale``.
 
         Parameters
@@ -720,9 +791,11 @@ class HilbertBasis:
             Box margin beyond ``bounds`` in length scales (the Dirichlet boundary pulls g to 0).
         max_basis : int
             Largest ``M_x * M_y`` accepted (memory ~ 16 M^2 bytes); past it use the tiled solver.
+        margin_m : float, optional
+            Margin in metres, overriding ``margin_lengthscales`` (a sum kernel's long term needs more).
         """
         xmin, xmax, ymin, ymax = bounds
-        margin = margin_lengthscales * lengthscale
+        margin = margin_lengthscales * lengthscale if margin_m is None else float(margin_m)
         c = (0.5 * (xmin + xmax), 0.5 * (ymin + ymax))
         half = (0.5 * (xmax - xmin) + margin, 0.5 * (ymax - ymin) + margin)
         m = tuple(max(4, int(math.ceil(basis_factor * 2.0 * h / (math.pi * lengthscale)))) for h in half)
@@ -759,14 +832,23 @@ class HilbertBasis:
         h = np.asarray(self.half_width_m)
         return np.all(np.abs(xy - c) < h, axis=1)
 
-    def spectral_weights(self, kernel: SquaredExponential) -> tuple[FloatArray, FloatArray]:
-        """Per-axis factors ``(s_x, s_y)`` with ``S_(jx, jy) = variance * s_x[jx] * s_y[jy]``."""
-        return kernel.spectral_density_1d(self.frequencies(0)), kernel.spectral_density_1d(self.frequencies(1))
+    def spectral_factors(self, kernel: Kernel) -> list[tuple[float, FloatArray, FloatArray]]:
+        """Per term ``(variance, s_x, s_y)`` with ``S_(jx, jy) = sum variance * s_x[jx] * s_y[jy]``."""
+        wx, wy = self.frequencies(0), self.frequencies(1)
+        return [(p.variance, p.spectral_density_1d(wx), p.spectral_density_1d(wy)) for p in kernel.parts]
 
-    def prior_weights(self, kernel: SquaredExponential) -> FloatArray:
+    def prior_weights(self, kernel: Kernel) -> FloatArray:
         """``S(sqrt(lambda_j))`` for all 2-D basis functions, (M,) [m^2 * m^2]."""
-        sx, sy = self.spectral_weights(kernel)
-        return kernel.variance * np.outer(sx, sy).ravel()
+        out = np.zeros(self.size)
+        for a, sx, sy in self.spectral_factors(kernel):
+            out += a * np.outer(sx, sy).ravel()
+        return out
+
+
+def basis_margin_m(kernel: Kernel, margin_lengthscales: float, long_margin_lengthscales: float = 1.0) -> float:
+    """Box margin [m]: ``margin_lengthscales`` of the shortest length scale, and at least
+    ``long_margin_lengthscales`` of the longest (a sum kernel's long term)."""
+    return max(margin_lengthscales * kernel.min_lengthscale, long_margin_lengthscales * kernel.max_lengthscale)
 
 
 def _tensor_index(coords: FloatArray) -> tuple[FloatArray, NDArray[np.intp]]:
@@ -896,7 +978,7 @@ def _design_rows(basis: HilbertBasis, xy: FloatArray, u: FloatArray | None,
 @dataclass(frozen=True)
 class _HilbertPosterior:
     basis: HilbertBasis
-    kernel: SquaredExponential
+    kernel: Kernel
     mean: _Mean
     sqrt_s: FloatArray  # (M,)
     chol_f: FloatArray  # (M, M) Fortran, lower Cholesky of A
@@ -905,7 +987,7 @@ class _HilbertPosterior:
 
 
 def _hilbert_solve(stats_e: _HilbertStats, stats_d: _HilbertStats, basis: HilbertBasis,
-                   kernel: SquaredExponential, scale_e: float, scale_d: float,
+                   kernel: Kernel, scale_e: float, scale_d: float,
                    jitter: float = 0.0) -> tuple[FloatArray, FloatArray, FloatArray, float]:
     """Cholesky of ``A = I + S^1/2 (G_e / s_e + G_d / s_d) S^1/2`` and eq 75 in reduced-rank form.
 
@@ -985,8 +1067,9 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
         qx = (px[:, :, None] * px[:, None, :]).reshape(x.size, mx * mx)
         qy = (py[:, :, None] * py[:, None, :]).reshape(y.size, my * my)
         explained = ((qx @ c4) @ qy.T).T  # (ny, nx)
-        sx, sy = basis.spectral_weights(kernel)
-        prior = kernel.variance * np.outer((py * py) @ sy, (px * px) @ sx)
+        prior = np.zeros_like(explained)
+        for a, sx, sy in basis.spectral_factors(kernel):
+            prior += a * np.outer((py * py) @ sy, (px * px) @ sx)
         var = kernel.variance - prior + explained
         std = np.sqrt(np.maximum(var, 0.0))
     outside = ~basis.contains(np.column_stack([xx.ravel(), yy.ravel()])).reshape(y.size, x.size)
@@ -1078,7 +1161,7 @@ class TerrainGP:
     the values in use after ``fit`` (the fitted ones when ``optimize=True``).
     """
 
-    kernel: SquaredExponential = field(default_factory=SquaredExponential)
+    kernel: Kernel = field(default_factory=SquaredExponential)
     mean: MeanKind = "plane"
     solver: SolverKind = "exact"
     elevation_noise_scale: float = 1.0
@@ -1090,8 +1173,8 @@ class TerrainGP:
     max_basis: int = 6400
 
     def __post_init__(self) -> None:
-        if not isinstance(self.kernel, SquaredExponential):
-            raise ValueError(f"kernel must be a SquaredExponential, got {type(self.kernel).__name__}")
+        if not isinstance(self.kernel, (SquaredExponential, SumKernel)):
+            raise ValueError(f"kernel must be a SquaredExponential or SumKernel, got {type(self.kernel).__name__}")
         if self.mean not in ("plane", "constant", "zero"):
             raise ValueError(f"mean must be 'plane', 'constant' or 'zero', got {self.mean!r}")
         if self.solver not in ("exact", "scalable"):
@@ -1156,13 +1239,13 @@ class TerrainGP:
         # a degenerate extent (all points on a line) still needs a box
         return b
 
-    def _solve(self, design: _Design, kernel: SquaredExponential, se: float, sd: float):
+    def _solve(self, design: _Design, kernel: Kernel, se: float, sd: float):
         mean = _fit_mean(design, self.mean)
         if self.solver == "exact":
             return _exact_fit(design, kernel, mean, se, sd, self.jitter)
-        basis = HilbertBasis.for_region(self._region(design), kernel.lengthscale,
-                                        basis_factor=self.basis_factor,
-                                        margin_lengthscales=self.margin_lengthscales, max_basis=self.max_basis)
+        basis = HilbertBasis.for_region(self._region(design), kernel.min_lengthscale,
+                                        basis_factor=self.basis_factor, max_basis=self.max_basis,
+                                        margin_m=basis_margin_m(kernel, self.margin_lengthscales))
         y = _residuals(design, mean)
         stats_e = _hilbert_stats(basis, design.xy_e, None, y[: design.n_e], design.var_e)
         stats_d = _hilbert_stats(basis, design.xy_d, design.u_d, y[design.n_e:], design.var_d)

@@ -32,9 +32,12 @@ from scipy.linalg import lapack
 from arcticnav.mapping.gp import (
     ElevationObs,
     HilbertBasis,
+    Kernel,
     SlopeObs,
     SquaredExponential,
+    SumKernel,
     TerrainGP,
+    basis_margin_m,
     _design,
     _exact_fit,
     _fit_mean,
@@ -55,8 +58,8 @@ class HyperparameterFit:
 
     Attributes
     ----------
-    kernel : SquaredExponential
-        Fitted variance [m^2] and length scale [m].
+    kernel : SquaredExponential or SumKernel
+        Fitted variance(s) [m^2] and length scale(s) [m].
     elevation_noise_scale, slope_noise_scale : float
         Fitted multipliers of the given noise variances.
     lml : float
@@ -67,13 +70,23 @@ class HyperparameterFit:
     message : str
     """
 
-    kernel: SquaredExponential
+    kernel: Kernel
     elevation_noise_scale: float
     slope_noise_scale: float
     lml: float
     n_evaluations: int
     success: bool
     message: str
+
+
+def _kernel_from(x: FloatArray, n_parts: int) -> Kernel:
+    parts = [SquaredExponential(math.exp(x[2 * i]), math.exp(x[2 * i + 1])) for i in range(n_parts)]
+    return parts[0] if n_parts == 1 else SumKernel(tuple(parts))
+
+
+def _log_params(kernel: Kernel, se: float, sd: float) -> FloatArray:
+    vals = [v for p in kernel.parts for v in (p.variance, p.lengthscale)] + [se, sd]
+    return np.log(vals)
 
 
 def reduced_rank_lml(
@@ -84,7 +97,7 @@ def reduced_rank_lml(
     *,
     gradient: bool = True,
 ) -> tuple[float, FloatArray | None]:
-    """Eq 75 in reduced-rank form and its gradient in ``(log alpha, log l, log s_e, log s_d)``.
+    """Eq 75 in reduced-rank form and its gradient in ``(log alpha_i, log l_i, ..., log s_e, log s_d)``.
 
     With ``A = I + S^1/2 P S^1/2``, ``P = G_e / s_e + G_d / s_d``, ``b = S^1/2 r``, ``beta = A^-1 b``::
 
@@ -92,12 +105,17 @@ def reduced_rank_lml(
         d lml / d log s_e = -1/2 (n_e - tr(A^-1 S^1/2 G_e S^1/2) / s_e
                                   - yy_e / s_e + 2 m^T r_e / s_e - m^T G_e m / s_e),   m = S^1/2 beta
 
-    and ``d log S_j / d log alpha = 1``, ``d log S_j / d log l = 2 - l^2 |omega_j|^2`` (SE spectrum).
+    and, with ``S_j = sum_i S_ij`` over the SE terms, ``d log S_j / d log alpha_i = S_ij / S_j`` and
+    ``d log S_j / d log l_i = S_ij / S_j (2 - l_i^2 |omega_j|^2)`` (SE spectrum).
     """
-    log_a, log_l, log_se, log_sd = (float(v) for v in log_params)
-    kernel = SquaredExponential(math.exp(log_a), math.exp(log_l))
+    x = np.asarray(log_params, dtype=np.float64)
+    n_parts = (x.size - 2) // 2
+    kernel = _kernel_from(x, n_parts)
+    log_se, log_sd = float(x[-2]), float(x[-1])
     se, sd = math.exp(log_se), math.exp(log_sd)
-    s = basis.prior_weights(kernel)
+    terms = [a * np.outer(sx, sy).ravel() for a, sx, sy in basis.spectral_factors(kernel)]
+    s = np.sum(terms, axis=0)
+    s = np.maximum(s, 1e-300)
     sq = np.sqrt(s)
     p = stats_e.gram / se
     if stats_d.n:
@@ -109,7 +127,7 @@ def reduced_rank_lml(
     b = sq * r
     chol, info = lapack.dpotrf(a.T, lower=1, clean=1, overwrite_a=1)
     if info != 0:
-        return -np.inf, (np.zeros(4) if gradient else None)
+        return -np.inf, (np.zeros(x.size) if gradient else None)
     beta = lapack.dpotrs(chol, b, lower=1)[0]
     n = stats_e.n + stats_d.n
     yy = stats_e.yy / se + stats_d.yy / sd
@@ -124,9 +142,11 @@ def reduced_rank_lml(
     dls = -0.5 * (1.0 - np.diag(ainv) - beta**2)  # d lml / d log S_j
     wx, wy = basis.frequencies(0), basis.frequencies(1)
     omega2 = (wx[:, None] ** 2 + wy[None, :] ** 2).ravel()
-    l2 = kernel.lengthscale**2
-    g_a = float(np.sum(dls))
-    g_l = float(dls @ (2.0 - l2 * omega2))
+    grad = np.zeros(x.size)
+    for i, (part, term) in enumerate(zip(kernel.parts, terms)):
+        share = dls * (term / s)
+        grad[2 * i] = float(np.sum(share))
+        grad[2 * i + 1] = float(share @ (2.0 - part.lengthscale**2 * omega2))
     c = ainv * sq[:, None]
     c *= sq[None, :]  # C = S^1/2 A^-1 S^1/2
     m = sq * beta
@@ -139,10 +159,12 @@ def reduced_rank_lml(
         d_quad = -stats.yy / scale + 2.0 * float(m @ stats.rhs) / scale - float(m @ stats.gram @ m) / scale
         return -0.5 * (d_quad + d_logdet)
 
-    return lml, np.array([g_a, g_l, noise_grad(stats_e, se), noise_grad(stats_d, sd)])
+    grad[-2] = noise_grad(stats_e, se)
+    grad[-1] = noise_grad(stats_d, sd)
+    return lml, grad
 
 
-def _initial_variance(elevations: ElevationObs | None, mean: str) -> float:
+def _initial_variance(elevations: ElevationObs | None) -> float:
     if elevations is None or len(elevations) < 2:
         return 1.0
     return max(float(np.var(elevations.z)), 1e-2)
@@ -152,7 +174,7 @@ def fit_hyperparameters(
     elevations: ElevationObs | None = None,
     slopes: SlopeObs | None = None,
     *,
-    kernel: SquaredExponential | None = None,
+    kernel: Kernel | None = None,
     mean: str = "plane",
     solver: str = "scalable",
     elevation_noise_scale: float = 1.0,
@@ -167,14 +189,14 @@ def fit_hyperparameters(
     max_rounds: int = 6,
     max_iter: int = 60,
 ) -> HyperparameterFit:
-    """Maximise the log marginal likelihood (eq 75) over variance, length scale and noise scales.
+    """Maximise the log marginal likelihood (eq 75) over variances, length scales and noise scales.
 
     Parameters
     ----------
     elevations, slopes : ElevationObs, SlopeObs
         The observations (at least one).
-    kernel : SquaredExponential, optional
-        Starting point; default: variance of the elevations, l = 17.7 m.
+    kernel : SquaredExponential or SumKernel, optional
+        Starting point (a SumKernel fits every term); default: variance of the elevations, l = 17.7 m.
     mean : {"plane", "constant", "zero"}
         Mean surface (fixed during the fit).
     solver : {"scalable", "exact"}
@@ -183,13 +205,13 @@ def fit_hyperparameters(
     elevation_noise_scale, slope_noise_scale : float
         Starting noise scales (kept fixed if ``fit_noise`` is False).
     lengthscale_bounds_m, variance_bounds_m2, noise_scale_bounds : (low, high)
-        Search box.
+        Search box (per term).
     basis_factor, margin_lengthscales :
         Reduced-rank basis for the fit (coarser than for the map: the likelihood's optimum is insensitive
         to the highest, truncated frequencies).
     range_factor : float
-        Each round searches ``l`` within ``[l_c / range_factor, l_c * range_factor]`` on a basis built for
-        that range; a round that ends on a range edge starts another one there.
+        Each round searches every ``l_i`` within ``[l_i / range_factor, l_i * range_factor]`` on a basis
+        built for that range; a round that ends on a range edge starts another one there.
     max_rounds, max_iter : int
 
     Returns
@@ -198,22 +220,28 @@ def fit_hyperparameters(
     """
     design = _design(elevations, slopes)
     if kernel is None:
-        kernel = SquaredExponential(_initial_variance(elevations, mean), math.sqrt(315.0))
+        kernel = SquaredExponential(_initial_variance(elevations), math.sqrt(315.0))
+    n_parts = len(kernel.parts)
     mean_fn = _fit_mean(design, mean)
     y = _residuals(design, mean_fn)
-    lo = np.log([variance_bounds_m2[0], lengthscale_bounds_m[0], noise_scale_bounds[0], noise_scale_bounds[0]])
-    hi = np.log([variance_bounds_m2[1], lengthscale_bounds_m[1], noise_scale_bounds[1], noise_scale_bounds[1]])
-    x0 = np.log([kernel.variance, kernel.lengthscale, elevation_noise_scale, slope_noise_scale])
-    x0 = np.clip(x0, lo, hi)
-    free = np.array([True, True, fit_noise and design.n_e > 0, fit_noise and design.n_d > 0])
+    lo = np.log([variance_bounds_m2[0], lengthscale_bounds_m[0]] * n_parts + [noise_scale_bounds[0]] * 2)
+    hi = np.log([variance_bounds_m2[1], lengthscale_bounds_m[1]] * n_parts + [noise_scale_bounds[1]] * 2)
+    x0 = np.clip(_log_params(kernel, elevation_noise_scale, slope_noise_scale), lo, hi)
+    free = np.ones(x0.size, dtype=bool)
+    free[-2] = fit_noise and design.n_e > 0
+    free[-1] = fit_noise and design.n_d > 0
+    l_idx = np.arange(1, 2 * n_parts, 2)
+
+    def result(x: FloatArray, lml: float, n_eval: int, success: bool, message: str) -> HyperparameterFit:
+        return HyperparameterFit(_kernel_from(x, n_parts), math.exp(x[-2]), math.exp(x[-1]), lml, n_eval,
+                                 success, message)
 
     if solver == "exact":
         def negative(xf: FloatArray) -> float:
             x = x0.copy()
             x[free] = xf
-            k = SquaredExponential(math.exp(x[0]), math.exp(x[1]))
             try:
-                post = _exact_fit(design, k, mean_fn, math.exp(x[2]), math.exp(x[3]), 1e-8)
+                post = _exact_fit(design, _kernel_from(x, n_parts), mean_fn, math.exp(x[-2]), math.exp(x[-1]), 1e-8)
             except np.linalg.LinAlgError:
                 return 1e300
             return -post.lml
@@ -222,9 +250,7 @@ def fit_hyperparameters(
                                 options={"maxiter": max_iter})
         x = x0.copy()
         x[free] = res.x
-        return HyperparameterFit(SquaredExponential(math.exp(x[0]), math.exp(x[1])), math.exp(x[2]),
-                                 math.exp(x[3]), float(-res.fun), int(res.nfev), bool(res.success),
-                                 str(res.message))
+        return result(x, float(-res.fun), int(res.nfev), bool(res.success), str(res.message))
     if solver != "scalable":
         raise ValueError(f"solver must be 'exact' or 'scalable', got {solver!r}")
 
@@ -234,16 +260,18 @@ def fit_hyperparameters(
     lml = -np.inf
     success, message = False, "no round run"
     for _round in range(max_rounds):
-        lc = math.exp(x[1])
-        l_lo = max(lc / range_factor, math.exp(lo[1]))
-        l_hi = min(lc * range_factor, math.exp(hi[1]))
-        basis = HilbertBasis.for_region(region, l_lo, basis_factor=basis_factor,
-                                        margin_lengthscales=margin_lengthscales * l_hi / l_lo,
-                                        max_basis=9000)
+        lc = np.exp(x[l_idx])
+        l_lo = np.maximum(lc / range_factor, math.exp(lo[1]))
+        l_hi = np.minimum(lc * range_factor, math.exp(hi[1]))
+        # the basis must resolve the shortest length scale the round may reach and span the longest
+        probe = SumKernel(tuple(SquaredExponential(1.0, float(v)) for v in np.concatenate([l_lo, l_hi])))
+        basis = HilbertBasis.for_region(region, float(l_lo.min()), basis_factor=basis_factor, max_basis=9000,
+                                        margin_m=basis_margin_m(probe, margin_lengthscales))
         stats_e = _hilbert_stats(basis, design.xy_e, None, y[: design.n_e], design.var_e)
         stats_d = _hilbert_stats(basis, design.xy_d, design.u_d, y[design.n_e:], design.var_d)
         bounds = list(zip(lo, hi))
-        bounds[1] = (math.log(l_lo), math.log(l_hi))
+        for k, i in enumerate(l_idx):
+            bounds[i] = (math.log(l_lo[k]), math.log(l_hi[k]))
 
         def negative(xf: FloatArray, stats_e=stats_e, stats_d=stats_d, basis=basis) -> tuple[float, FloatArray]:
             nonlocal n_eval
@@ -261,14 +289,14 @@ def fit_hyperparameters(
                                 options={"maxiter": max_iter})
         x[free] = res.x
         lml, success, message = float(-res.fun), bool(res.success), str(res.message)
-        at_low = res.x[1] <= math.log(l_lo) + 0.01 and l_lo > math.exp(lo[1]) * 1.0001
-        at_high = res.x[1] >= math.log(l_hi) - 0.01 and l_hi < math.exp(hi[1]) * 0.9999
-        if not (at_low or at_high):
+        ls = x[l_idx]
+        at_low = (ls <= np.log(l_lo) + 0.01) & (l_lo > math.exp(lo[1]) * 1.0001)
+        at_high = (ls >= np.log(l_hi) - 0.01) & (l_hi < math.exp(hi[1]) * 0.9999)
+        if not (at_low.any() or at_high.any()):
             break
     else:
         message = f"length scale still on the edge of the search range after {max_rounds} rounds"
-    return HyperparameterFit(SquaredExponential(math.exp(x[0]), math.exp(x[1])), math.exp(x[2]),
-                             math.exp(x[3]), lml, n_eval, success, message)
+    return result(x, lml, n_eval, success, message)
 
 
 @dataclass(frozen=True)

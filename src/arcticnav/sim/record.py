@@ -54,6 +54,17 @@ def load_site(world: str, *, seed: int) -> Site:
     raise ValueError(f"unknown world {world!r}; expected a preset in {list(PRESETS)} or a GeoTIFF DEM path")
 
 
+def _check_writable(out: Path) -> None:
+    """Fail before any simulation work if ``out`` cannot be created or written."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"cannot write to output directory {out}: {exc.strerror or exc}") from exc
+
+
 def _steps(rate_hz: float, dt_s: float) -> int:
     return max(1, int(round(1.0 / (rate_hz * dt_s))))
 
@@ -75,6 +86,7 @@ def record_traverse(
     if config.duration_s <= 0:
         raise ValueError(f"duration must be positive, got {config.duration_s} s")
     out = Path(out_dir)
+    _check_writable(out)
     weather = weather_preset(config.weather)
     site = site if site is not None else load_site(config.world, seed=config.seed)
     rng = np.random.default_rng(config.seed)

@@ -8,13 +8,16 @@ exact derivative, so slopes and normals agree with elevations to round-off (thes
 truth).
 
 A :class:`Site` pairs the ~600 m drivable terrain with a large, coarse background of mountains that is only
-rendered. Inside the drivable area the background lies at least 2 m under the drivable terrain (hidden);
-beyond it, it carries the drivable edge on, 1-3 m lower, and rises into valley walls and peaks.
+rendered. Inside the drivable area the background lies at least 2 m under the drivable terrain (hidden),
+for its spline and for the triangles a renderer draws between its nodes; beyond the edge it carries the
+drivable terrain on, 3-5 m lower for the first ~50 m, ~1 m lower from ~100 m, and rises into valley
+walls and peaks.
 
 Procedural presets (:data:`PRESETS`, thesis 2.2): ``plateau`` (Mendenhall site D), ``hummocky`` (site C:
 1-2 m hummocks, blue ice, crevasses, melt ponds), ``undulating`` (site E), ``lake_basin`` (Lemon Creek
 site B), ``cirque`` (Arikaree). They use band-limited spectral noise and analytic bumps, nothing finer than
-a few cells, so that the spline does not ring.
+a few cells, so that the spline does not ring (crevasses, 1-2 m deep over 3-4 nodes, are the exception:
+there it overshoots the nodes by up to ~0.2 m).
 """
 
 from __future__ import annotations
@@ -673,12 +676,12 @@ def _crevasses(
     r = rng.uniform(min(keep_out_m + 60.0, half_size - 60.0), max(half_size - 60.0, 1.0))
     a = rng.uniform(0.0, 2.0 * np.pi)
     centre = np.array([r * np.cos(a), r * np.sin(a)])
-    heading = rng.uniform(0.0, np.pi)
+    heading, spacing = rng.uniform(0.0, np.pi), rng.uniform(10.0, 18.0)
     for k in range(count):
-        phi = heading + rng.normal(0.0, 0.12)
+        phi = heading + rng.normal(0.0, 0.04)  # nearly parallel: neighbours never touch
         t = np.array([np.cos(phi), np.sin(phi)])
         n = np.array([-t[1], t[0]])
-        c = centre + n * (k - 0.5 * (count - 1)) * rng.uniform(9.0, 18.0) + t * rng.uniform(-15.0, 15.0)
+        c = centre + n * (k - 0.5 * (count - 1)) * spacing + t * rng.uniform(-15.0, 15.0)
         if np.hypot(*c) < keep_out_m:
             continue
         length, half_width, depth = rng.uniform(20.0, 60.0), rng.uniform(1.6, 2.0), rng.uniform(1.0, 2.0)

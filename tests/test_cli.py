@@ -1,0 +1,97 @@
+"""The command line: help lists the commands; bad input gives one clear line and exit code 1."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+from rasterio.transform import from_origin
+from typer.testing import CliRunner
+
+from arcticnav.cli import app
+
+RUNNER = CliRunner()
+
+
+def _record(*args: str) -> object:
+    return RUNNER.invoke(app, ["sim", "record", *args])
+
+
+def _one_error_line(result, *fragments: str) -> None:
+    assert result.exit_code == 1, result.output
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith("error: ")
+    for fragment in fragments:
+        assert fragment in lines[0]
+    assert "Traceback" not in result.output
+
+
+def test_help_lists_commands():
+    result = RUNNER.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for command in ("demo", "sim"):
+        assert command in result.output
+    sub = RUNNER.invoke(app, ["sim", "--help"])
+    assert "record" in sub.output
+
+
+def test_unknown_preset(tmp_path):
+    _one_error_line(_record("--world", "moon", "--out", str(tmp_path / "t")), "moon")
+
+
+def test_unknown_weather(tmp_path):
+    _one_error_line(_record("--weather", "fog", "--out", str(tmp_path / "t")), "fog")
+
+
+def test_zero_duration(tmp_path):
+    _one_error_line(_record("--duration", "0", "--out", str(tmp_path / "t")), "duration")
+
+
+def test_missing_dem(tmp_path):
+    missing = tmp_path / "nope.tif"
+    _one_error_line(_record("--world", str(missing), "--out", str(tmp_path / "t")), "nope.tif")
+
+
+def test_corrupt_dem(tmp_path):
+    bad = tmp_path / "corrupt.tif"
+    bad.write_bytes(b"this is not a GeoTIFF" * 10)
+    _one_error_line(_record("--world", str(bad), "--out", str(tmp_path / "t")), "corrupt.tif")
+
+
+def test_all_nan_dem(tmp_path):
+    path = tmp_path / "nan.tif"
+    with rasterio.open(
+        path, "w", driver="GTiff", width=40, height=40, count=1, dtype="float32", crs="EPSG:32607",
+        transform=from_origin(500000.0, 6500000.0, 20.0, 20.0), nodata=np.nan,
+    ) as dst:
+        dst.write(np.full((1, 40, 40), np.nan, dtype=np.float32))
+    _one_error_line(_record("--world", str(path), "--out", str(tmp_path / "t")), "nan.tif")
+
+
+def test_unwritable_output(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    _one_error_line(_record("--duration", "1", "--out", str(blocker / "out")), "a_file")
+
+
+def test_debug_shows_traceback(tmp_path):
+    result = RUNNER.invoke(app, ["--debug", "sim", "record", "--world", "moon", "--out", str(tmp_path / "t")])
+    assert result.exit_code != 0
+    assert isinstance(result.exception, ValueError)
+
+
+def test_console_script_exit_code(tmp_path):
+    exe = Path(sys.executable).with_name("arcticnav")
+    if not exe.exists():
+        pytest.skip("console script not installed in this environment")
+    proc = subprocess.run(
+        [str(exe), "sim", "record", "--world", "moon", "--out", str(tmp_path / "t")],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 1
+    assert proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith("error: ")
