@@ -65,11 +65,9 @@ def test_flat_plane_horizon_matches_analytic_and_slope_is_zero():
     assert np.all(np.isfinite(measured_boundary))
     assert np.max(np.abs(measured_boundary - analytic_boundary)) <= 1.0
     assert np.nanmax(np.abs(truth.slope_deg)) < 1e-6
-    # Sky (the skybox) appears only above the horizontal direction, never where the ground is.
+    # The low background is hidden below the plane's edge: every pixel is either ground or sky.
     assert not np.any(truth.sky_mask & truth.ground_mask)
-    horizontal_row = world.camera.cy_px - world.camera.fy_px * np.tan(np.radians(CAMERA.pitch_down_deg))
-    rows = np.nonzero(truth.sky_mask.any(axis=1))[0]
-    assert rows.size and rows.max() < horizontal_row
+    assert np.all(truth.sky_mask | truth.ground_mask)
     assert np.all(np.isnan(truth.slope_deg[~truth.ground_mask]))
 
 
