@@ -117,7 +117,7 @@ def test_sum_kernel_gradient_equals_finite_differences(prior_draw):
     elev, slopes = prior_draw
     design = _design(elev, slopes)
     y = _residuals(design, _fit_mean(design, "plane"))
-    basis = HilbertBasis.for_region(design.bounds(), 12.0, margin_m=100.0)
+    basis = HilbertBasis.for_region(design.bounds(), 16.0, margin_m=100.0)
     se = _hilbert_stats(basis, design.xy_e, None, y[: design.n_e], design.var_e)
     sd = _hilbert_stats(basis, design.xy_d, design.u_d, y[design.n_e:], design.var_d)
     x = np.log([5.0, 18.0, 20.0, 90.0, 1.3, 0.8])

@@ -241,8 +241,8 @@ class TerrainEvalConfig:
     resolution_m: float = 2.0
     solver: str = "scalable"
     optimize: bool = True
-    initial_variance_m2: float = 10.0
-    initial_lengthscale_m: float = math.sqrt(315.0)
+    #: initial SE terms (variance [m^2], length scale [m]); two terms = short + long scale (a sum kernel)
+    kernel_terms: tuple[tuple[float, float], ...] = ((10.0, math.sqrt(315.0)), (100.0, 150.0))
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     selection: LandmarkSelection = field(default_factory=LandmarkSelection)
@@ -268,10 +268,22 @@ def _score(pred: FloatArray, truth: FloatArray, mask: NDArray[np.bool_]) -> floa
     return float(np.sqrt(np.mean((pred[ok] - truth[ok]) ** 2))) if ok.any() else float("nan")
 
 
+def initial_kernel(cfg: TerrainEvalConfig):
+    """The starting kernel of the fit: one SE term or a sum of them."""
+    parts = [SquaredExponential(a, l) for a, l in cfg.kernel_terms]
+    k = parts[0]
+    for p in parts[1:]:
+        k = k + p
+    return k
+
+
+def _kernel_summary(kernel) -> list[dict]:
+    return [{"variance_m2": p.variance, "lengthscale_m": p.lengthscale} for p in kernel.parts]
+
+
 def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None) -> tuple[TerrainGP, float]:
     t0 = time.perf_counter()
-    gp = TerrainGP(SquaredExponential(cfg.initial_variance_m2, cfg.initial_lengthscale_m), solver=cfg.solver,
-                   domain=bounds)
+    gp = TerrainGP(initial_kernel(cfg), solver=cfg.solver, domain=bounds)
     gp.fit(elevations=elev, slopes=slopes, optimize=cfg.optimize)
     return gp, time.perf_counter() - t0
 
@@ -342,7 +354,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                 "rms_site_m": _score(grid.mean, truth, site_mask),
                 "coverage_2std": float(np.mean(np.abs(err) <= 2.0 * grid.std)),
                 "coverage_2std_hull": float(np.mean(np.abs(err[hull_mask]) <= 2.0 * grid.std[hull_mask])),
-                "variance_m2": gp.kernel_.variance, "lengthscale_m": gp.kernel_.lengthscale,
+                "kernel": _kernel_summary(gp.kernel_),
                 "elevation_noise_scale": gp.elevation_noise_scale_, "slope_noise_scale": gp.slope_noise_scale_,
                 "lml": gp.log_marginal_likelihood(), "fit_s": secs,
             }

@@ -845,6 +845,43 @@ class HilbertBasis:
         return out
 
 
+def truncation_variance(basis: HilbertBasis, kernel: Kernel, x: FloatArray, y: FloatArray, *,
+                        grid: bool = False) -> FloatArray:
+    """Prior variance of the basis functions left out by the truncation, at points or on a grid.
+
+    For each SE term ``alpha s(w_x) s(w_y)`` the box prior variance factorises per axis:
+    ``alpha q_x(x) q_y(y)`` with ``q(x) = sum_j s(w_j) phi_j(x)^2``. The truncated sum (j <= M) is what
+    the reduced-rank model carries; the series run until the spectrum is negligible (1-D, cheap) gives
+    the full Dirichlet-box prior. Their difference, added to the reduced-rank posterior variance, restores
+    the high-frequency variance that no sparse data constrain. (Adding back ``alpha - phi^T S phi``
+    instead would also add the box's boundary deficit of long length scales, which the data do
+    constrain; it overstates the std of a sum kernel's long term.)
+
+    Returns (N,) for points, or (ny, nx) on the grid ``(y[i], x[j])`` with ``grid=True``.
+    """
+    out = None
+    for part in kernel.parts:
+        axes = []
+        for axis, coord in ((0, x), (1, y)):
+            half = basis.half_width_m[axis]
+            m = basis.n_basis[axis]
+            w_cut = math.sqrt(2.0 * 40.0) / part.lengthscale  # s(w) / s(0) < exp(-40) beyond
+            j_big = max(m, int(math.ceil(w_cut * 2.0 * half / math.pi)))
+            w = np.pi * np.arange(1, j_big + 1) / (2.0 * half)
+            sw = part.spectral_density_1d(w)
+            phi2 = np.sin(np.outer(np.asarray(coord) - basis.center_m[axis] + half, w)) ** 2 / half
+            q_full = phi2 @ sw
+            q_kept = phi2[:, :m] @ sw[:m]
+            axes.append((q_full, q_kept))
+        (fx, kx), (fy, ky) = axes
+        if grid:
+            term = part.variance * (np.outer(fy, fx) - np.outer(ky, kx))
+        else:
+            term = part.variance * (fx * fy - kx * ky)
+        out = term if out is None else out + term
+    return np.maximum(out, 0.0)
+
+
 def basis_margin_m(kernel: Kernel, margin_lengthscales: float, long_margin_lengthscales: float = 1.0) -> float:
     """Box margin [m]: ``margin_lengthscales`` of the shortest length scale, and at least
     ``long_margin_lengthscales`` of the longest (a sum kernel's long term)."""
@@ -1035,16 +1072,14 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
     inside = np.flatnonzero(basis.contains(xq))
     if return_std and cov_w is None:
         cov_w = _hilbert_covariance_of_weights(post)
-    prior_w = post.sqrt_s**2
     for c0 in range(0, inside.size, chunk):
         idx = inside[c0:c0 + chunk]
         h = _design_rows(basis, xq[idx], None)
         mean[idx] += h @ post.weights
         if return_std:
-            # truncation-corrected latent variance: alpha - phi^T S phi + phi^T C phi
-            explained = np.einsum("ij,ij->i", h @ cov_w, h)
-            prior = (h * h) @ prior_w
-            var[idx] = kernel.variance - prior + explained
+            # posterior variance of the truncated model plus the prior variance of the truncated terms
+            posterior = np.einsum("ij,ij->i", h @ cov_w, h)
+            var[idx] = posterior + truncation_variance(basis, kernel, xq[idx, 0], xq[idx, 1])
     std = None if var is None else np.sqrt(np.maximum(var, 0.0))
     return mean, std
 
@@ -1066,11 +1101,8 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
         c4 = cov_w.reshape(mx, my, mx, my).transpose(0, 2, 1, 3).reshape(mx * mx, my * my)
         qx = (px[:, :, None] * px[:, None, :]).reshape(x.size, mx * mx)
         qy = (py[:, :, None] * py[:, None, :]).reshape(y.size, my * my)
-        explained = ((qx @ c4) @ qy.T).T  # (ny, nx)
-        prior = np.zeros_like(explained)
-        for a, sx, sy in basis.spectral_factors(kernel):
-            prior += a * np.outer((py * py) @ sy, (px * px) @ sx)
-        var = kernel.variance - prior + explained
+        posterior = ((qx @ c4) @ qy.T).T  # (ny, nx)
+        var = posterior + truncation_variance(basis, kernel, x, y, grid=True)
         std = np.sqrt(np.maximum(var, 0.0))
     outside = ~basis.contains(np.column_stack([xx.ravel(), yy.ravel()])).reshape(y.size, x.size)
     if outside.any():
