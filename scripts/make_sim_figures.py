@@ -43,7 +43,7 @@ def render_view(world_name: str, weather: str, *, yaw_rad: float, seed: int = 0)
 
 def gallery(out_png: Path, dem: Path | None) -> Path:
     views = [(p, "overcast", 0.6) for p in PRESETS]
-    views += [("undulating", w, 2.2) for w in ("clear", "flat_light", "whiteout")]
+    views += [("lake_basin", w, 0.6) for w in ("clear", "flat_light", "whiteout")]
     if dem is not None and dem.exists():
         views.append((str(dem), "clear", 1.0))
     cols = 3

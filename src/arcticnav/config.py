@@ -139,7 +139,7 @@ class TextureConfig(_Model):
     size_px: int = Field(4096, ge=256, description="side of the square snow/ice detail texture")
     texel_m: float = Field(0.005, gt=0, description="ground size of one texel [m]")
     grain_contrast: float = Field(0.22, ge=0, le=1)
-    streak_strength: float = Field(0.03, ge=0, le=1, description="faint wind streaks (strong ones bias slope)")
+    streak_strength: float = Field(0.015, ge=0, le=1, description="faint wind streaks (strong ones bias slope)")
     seed: int = 7
 
 

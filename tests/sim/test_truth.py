@@ -10,7 +10,7 @@ from arcticnav.config import CameraConfig, RoverConfig, TextureConfig, weather_p
 from arcticnav.geometry import quat_from_euler, quat_multiply, quat_to_matrix
 from arcticnav.sim.terrain import Site, Terrain
 from arcticnav.sim.truth import frame_truth, image_plane_slope_deg
-from arcticnav.sim.world import Renderer, World
+from arcticnav.sim.world import LOD_FINE_RADIUS_M, PHYSICS_GROUP, Renderer, World
 from arcticnav.types import MENDENHALL, Pose
 
 CAMERA = CameraConfig(width_px=320, height_px=240)
@@ -101,16 +101,26 @@ def test_depth_points_agree_with_ray_casts():
     r = quat_to_matrix(cam.orientation_wxyz)
     rng = np.random.default_rng(0)
     v, u = np.nonzero(truth.ground_mask)
-    pick = rng.choice(u.size, 200, replace=False)
+    pick = rng.choice(u.size, 300, replace=False)
     k = world.camera
     drivable_id = mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_GEOM, "drivable")
+    physics_only = np.zeros(6, dtype=np.uint8)
+    physics_only[PHYSICS_GROUP] = 1  # the collision heightfield, not the drawn tiles
     geomid = np.zeros(1, dtype=np.int32)
+    near = 0
     for i in pick:
         ray = r @ np.array([(u[i] - k.cx_px) / k.fx_px, (v[i] - k.cy_px) / k.fy_px, 1.0])
-        dist = mujoco.mj_ray(world.model, world.data, cam.position_m, ray / np.linalg.norm(ray), None, 1, -1, geomid)
+        dist = mujoco.mj_ray(
+            world.model, world.data, cam.position_m, ray / np.linalg.norm(ray), physics_only, 1, -1, geomid
+        )
         assert geomid[0] == drivable_id
         z_depth = dist / np.linalg.norm(ray)  # ray has unit optical z before normalising
-        assert abs(z_depth - truth.depth_m[v[i], u[i]]) < 0.01 + 2e-4 * z_depth**2
+        if z_depth < 0.8 * LOD_FINE_RADIUS_M:  # drawn at full resolution: the same surface
+            near += 1
+            assert abs(z_depth - truth.depth_m[v[i], u[i]]) < 0.01 + 2e-4 * z_depth**2
+        else:  # coarse tiles, drawn 5 mm low: a few per cent at grazing angles
+            assert abs(z_depth - truth.depth_m[v[i], u[i]]) < 0.05 * z_depth
+    assert near > 100
 
 
 def test_image_plane_slope_sign_convention():

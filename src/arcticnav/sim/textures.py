@@ -108,7 +108,7 @@ def ice_texture(config: TextureConfig) -> U8Image:
         NoiseBand(0.08, 1.0 / n, t / 0.5, exponent=1.5),
     ]
     shade = 0.85 + periodic_noise(n, np.random.default_rng(config.seed + 1), bands)
-    return _to_rgb(shade, (0.74, 0.85, 0.93))
+    return _to_rgb(shade, (0.80, 0.88, 0.94))
 
 
 def water_texture(size_px: int, seed: int) -> U8Image:

@@ -1,11 +1,12 @@
 """The MuJoCo glacier world: terrain heightfields, materials, sky, light and weather, the rover, and
 an offscreen camera renderer that returns colour and metric depth from one render pass.
 
-Geometry (see DESIGN.md): the drivable terrain is one heightfield (cells <= 1.2 m) whose geom sits at
-world x, y; the distant mountains are a second, coarse heightfield that lies below the drivable one
-inside its bounds. Exposed ice and melt water are visual-only heightfields 2-3 cm above the snow
-(sunk below it elsewhere), in tiles only where they occur; their outlines follow the interpolated
-terrain rather than the grid.
+Geometry (see DESIGN.md): the drivable terrain is one heightfield (cells <= 1.2 m) at world x, y that
+the rover's contacts use; it is drawn as tiles at two levels of detail (full resolution within 60 m of
+the camera, every 4th node further out), which cuts the software renderer's triangle load about
+tenfold. The distant mountains are a second, coarse heightfield that lies below the drivable one
+inside its bounds. Exposed ice and melt water are visual-only tiles 2-3 cm above the snow (sunk below
+it elsewhere), only where they occur; their outlines follow the interpolated terrain, not the grid.
 
 MuJoCo's ``<visual><map>`` znear/zfar/fog values are fractions of ``<statistic extent>``; the world fixes
 ``extent = EXTENT_M`` so that those fractions are simple metre conversions.
@@ -41,6 +42,12 @@ ZFAR_M = 40000.0  # [m] far clip plane; MuJoCo draws the skybox just inside it
 SKY_DEPTH_M = 20000.0  # [m] depths beyond this are sky: twice the farthest terrain a world may hold
 OVERLAY_LIFT_M = {SURFACE_ICE: 0.02, SURFACE_WATER: 0.03}  # [m] above the snow surface
 OVERLAY_SINK_M = 0.25  # [m] below the snow surface where the overlay is absent
+PHYSICS_GROUP = 4  # the drivable heightfield that the rover touches; never drawn (its tiles are)
+LOD_HIDDEN_GROUP = 5  # tiles switched off for the current frame
+LOD_BLOCK_CELLS = 48  # tile side in grid cells
+LOD_STRIDE = 4  # coarse tiles keep every 4th node
+LOD_FINE_RADIUS_M = 60.0  # tiles closer than this to the camera are drawn at full resolution
+LOD_COARSE_DROP_M = 0.005  # [m] breaks the depth tie in the overlap strips in favour of fine tiles
 
 
 def _rgb(values: tuple[float, ...] | NDArray) -> str:
@@ -56,6 +63,8 @@ class _Hfield:
     cell_m: float
     material: str
     collides: bool
+    group: int = 0
+    lower_m: float = 0.0  # drawn this much below the given heights
 
     def asset(self) -> str:
         ny, nx = self.terrain_z.shape
@@ -70,7 +79,7 @@ class _Hfield:
         contact = "" if self.collides else ' contype="0" conaffinity="0"'
         return (
             f'<geom name="{self.name}" type="hfield" hfield="{self.name}" material="{self.material}" '
-            f'pos="{cx} {cy} {self.terrain_z.min()}"{contact}/>'
+            f'pos="{cx} {cy} {self.terrain_z.min() - self.lower_m}" group="{self.group}"{contact}/>'
         )
 
     def normalised(self) -> NDArray[np.float32]:
@@ -78,32 +87,64 @@ class _Hfield:
         return (z / max(float(z.max()), 1e-3)).astype(np.float32).ravel()
 
 
-def _overlays(terrain: Terrain, surface_class: int, name: str, *, block: int = 40) -> list[_Hfield]:
-    """Visual-only heightfields just above the snow where ``terrain.surface == surface_class``.
+@dataclass(frozen=True)
+class _Tile:
+    """One square block of a visual surface at two levels of detail, and its footprint."""
 
-    The grid is cut into ``block`` x ``block`` cell tiles and only tiles holding the class get a
-    heightfield, so the renderer draws few triangles where the class is absent.
+    fine: _Hfield
+    coarse: _Hfield
+    bounds_m: tuple[float, float, float, float]  # xmin, xmax, ymin, ymax
+
+
+def _lod_tiles(
+    z: NDArray[np.float64],
+    terrain: Terrain,
+    name: str,
+    material: str,
+    *,
+    keep: NDArray[np.bool_] | None = None,
+) -> list[_Tile]:
+    """Cut a node grid on ``terrain``'s lattice into tiles with a fine and a coarse heightfield.
+
+    The renderer shows a tile's fine version near the camera and its coarse one (every
+    ``LOD_STRIDE``-th node) further out; coarse tiles reach one coarse cell into their neighbours and
+    sit ``LOD_COARSE_DROP_M`` lower, so a fine tile always covers the seam and no crack opens.
+    ``keep`` (node mask) drops tiles holding no True node (overlays where their class is absent).
     """
-    if terrain.surface is None:
-        return []
-    present = terrain.surface == surface_class
-    ny, nx = present.shape
-    out = []
+    ny, nx = z.shape
+    cell, step, block = terrain.cell_m, LOD_STRIDE, LOD_BLOCK_CELLS
+    tiles = []
     for r0 in range(0, ny - 1, block):
         for c0 in range(0, nx - 1, block):
-            r1, c1 = min(r0 + block + 1, ny), min(c0 + block + 1, nx)
-            tile = present[r0:r1, c0:c1]
-            if not tile.any():
+            r1, c1 = min(r0 + block, ny - 1), min(c0 + block, nx - 1)
+            if keep is not None and not keep[r0 : r1 + 1, c0 : c1 + 1].any():
                 continue
-            lift = np.where(tile, OVERLAY_LIFT_M[surface_class], -OVERLAY_SINK_M)
-            out.append(
-                _Hfield(
-                    f"{name}_{r0}_{c0}", terrain.elevation_m[r0:r1, c0:c1] + lift,
-                    terrain.x0_m + c0 * terrain.cell_m, terrain.y0_m + r0 * terrain.cell_m, terrain.cell_m,
-                    name, collides=False,
-                )
+            x0, y0 = terrain.x0_m + c0 * cell, terrain.y0_m + r0 * cell
+            fine = _Hfield(f"{name}_f{r0}_{c0}", z[r0 : r1 + 1, c0 : c1 + 1], x0, y0, cell, material, False, 0)
+            # Coarse nodes on the same lattice, one coarse cell beyond the block where the grid allows.
+            cr0, cc0 = max(r0 - step, 0), max(c0 - step, 0)
+            cr1, cc1 = min(r1 + step, ny - 1), min(c1 + step, nx - 1)
+            rows = np.arange(cr0, cr1 + 1, step)
+            cols = np.arange(cc0, cc1 + 1, step)
+            coarse = _Hfield(
+                f"{name}_c{r0}_{c0}", z[np.ix_(rows, cols)], terrain.x0_m + cc0 * cell, terrain.y0_m + cr0 * cell,
+                cell * step, material, False, LOD_HIDDEN_GROUP, LOD_COARSE_DROP_M,
             )
-    return out
+            tiles.append(_Tile(fine, coarse, (x0, x0 + (c1 - c0) * cell, y0, y0 + (r1 - r0) * cell)))
+    return tiles
+
+
+def _surface_tiles(terrain: Terrain) -> list[_Tile]:
+    """Snow everywhere, plus ice and melt-water overlays 2-3 cm above it where the surface says so."""
+    tiles = _lod_tiles(terrain.elevation_m, terrain, "snow", "drivable")
+    if terrain.surface is None:
+        return tiles
+    for cls, name in ((SURFACE_ICE, "ice"), (SURFACE_WATER, "water")):
+        present = terrain.surface == cls
+        if present.any():
+            lift = np.where(present, OVERLAY_LIFT_M[cls], -OVERLAY_SINK_M)
+            tiles += _lod_tiles(terrain.elevation_m + lift, terrain, name, name, keep=present)
+    return tiles
 
 
 def sun_direction(weather: WeatherConfig) -> NDArray[np.float64]:
@@ -223,10 +264,10 @@ class World:
         hfields = [
             _Hfield("background", site.background.elevation_m, site.background.x0_m, site.background.y0_m,
                     site.background.cell_m, "background", collides=False),
-            _Hfield("drivable", d.elevation_m, d.x0_m, d.y0_m, d.cell_m, "drivable", collides=True),
+            _Hfield("drivable", d.elevation_m, d.x0_m, d.y0_m, d.cell_m, "drivable", True, PHYSICS_GROUP),
         ]
-        for cls, name in ((SURFACE_ICE, "ice"), (SURFACE_WATER, "water")):
-            hfields += _overlays(d, cls, name)
+        self.tiles = _surface_tiles(d)
+        hfields += [h for tile in self.tiles for h in (tile.fine, tile.coarse)]
         b = site.background.bounds
         if np.hypot(max(abs(b[0]), abs(b[1])), max(abs(b[2]), abs(b[3]))) > SKY_DEPTH_M / 2:
             raise ValueError(f"background terrain reaches beyond {SKY_DEPTH_M / 2:.0f} m from the origin")
@@ -247,6 +288,11 @@ class World:
             self.model, "mountains",
             textures.mountain_texture(b.elevation_m, b.slope_deg(bx, by), snow_rgb=snow_mean, seed=textures_cfg.seed),
         )
+        self._tile_geoms = np.array(
+            [[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, h.name) for h in (t.fine, t.coarse)]
+             for t in self.tiles], dtype=np.int64,
+        ).reshape(-1, 2)
+        self._tile_bounds = np.array([t.bounds_m for t in self.tiles]).reshape(-1, 4)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self.camera = CameraModel.from_fovy(camera.width_px, camera.height_px, camera.fovy_deg)
@@ -285,6 +331,15 @@ class World:
         """Let the rover come to rest on the terrain with the tracks stopped."""
         self.command(0.0, 0.0)
         self.step(max(1, int(round(duration_s / self.model.opt.timestep))))
+
+    def select_detail(self, viewpoint_xy_m: NDArray) -> None:
+        """Show fine tiles within ``LOD_FINE_RADIUS_M`` of the viewpoint and coarse ones elsewhere."""
+        b = self._tile_bounds
+        dx = np.maximum(np.maximum(b[:, 0] - viewpoint_xy_m[0], viewpoint_xy_m[0] - b[:, 1]), 0.0)
+        dy = np.maximum(np.maximum(b[:, 2] - viewpoint_xy_m[1], viewpoint_xy_m[1] - b[:, 3]), 0.0)
+        near = np.hypot(dx, dy) < LOD_FINE_RADIUS_M
+        self.model.geom_group[self._tile_geoms[:, 0]] = np.where(near, 0, LOD_HIDDEN_GROUP)
+        self.model.geom_group[self._tile_geoms[:, 1]] = np.where(near, LOD_HIDDEN_GROUP, 0)
 
     def set_base_pose(self, pose: Pose) -> None:
         """Place the rover kinematically (at rest) at ``pose`` of ``base_link`` in world ENU.
@@ -335,7 +390,8 @@ class Renderer:
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         self._scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 100)
         self._option = mujoco.MjvOption()
-        self._option.geomgroup[ROVER_GEOM_GROUP] = 0
+        for group in (ROVER_GEOM_GROUP, PHYSICS_GROUP, LOD_HIDDEN_GROUP):
+            self._option.geomgroup[group] = 0
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._camera.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "front")
@@ -352,6 +408,7 @@ class Renderer:
     def render(self) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
         """Return ``(rgb (H, W, 3) uint8, depth_m (H, W) float32)`` for the current state."""
         self._gl.make_current()
+        self._world.select_detail(self._world.camera_pose().position_m[:2])
         mujoco.mjv_updateScene(
             self._world.model, self._world.data, self._option, self._perturb, self._camera,
             mujoco.mjtCatBit.mjCAT_ALL, self._scene,
