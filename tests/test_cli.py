@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
-from rasterio.transform import from_origin
+from affine import Affine
 from typer.testing import CliRunner
 
 from arcticnav.cli import app
@@ -67,7 +67,7 @@ def test_all_nan_dem(tmp_path):
     path = tmp_path / "nan.tif"
     with rasterio.open(
         path, "w", driver="GTiff", width=40, height=40, count=1, dtype="float32", crs="EPSG:32607",
-        transform=from_origin(500000.0, 6500000.0, 20.0, 20.0), nodata=np.nan,
+        transform=Affine(20.0, 0.0, 500000.0, 0.0, -20.0, 6500000.0), nodata=np.nan,
     ) as dst:
         dst.write(np.full((1, 40, 40), np.nan, dtype=np.float32))
     _one_error_line(_record("--world", str(path), "--out", str(tmp_path / "t")), "nan.tif")

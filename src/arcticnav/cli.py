@@ -84,18 +84,24 @@ def sim_record(
     gps_model: Annotated[str, typer.Option(help="white | markov")] = "markov",
     gps_sigma: Annotated[float, typer.Option(help="rated GPS 1-sigma per axis [m]")] = 10.0,
     config: Annotated[Path | None, typer.Option(help="YAML SimConfig (CLI options override)")] = None,
-    overwrite: bool = False,
+    center_lat: Annotated[float | None, typer.Option(help="DEM worlds: centre latitude [deg]")] = None,
+    center_lon: Annotated[float | None, typer.Option(help="DEM worlds: centre longitude [deg]")] = None,
+    shadows: Annotated[bool, typer.Option(help="cast shadows (3x slower to render)")] = False,
+    overwrite: Annotated[bool, typer.Option(help="replace an existing traverse in --out")] = False,
 ) -> None:
     """Simulate a traverse and write it as a ROS 2 bag (MCAP) + terrain.tif + traverse.yaml."""
     with _domain_errors(ctx):
-        from arcticnav.sim.record import record_traverse
+        from arcticnav.sim.record import load_site, record_traverse
 
         cfg = _sim_config(
             config_file=config, world=world, weather=weather, seed=seed, duration=duration,
             gps_model=gps_model, gps_sigma=gps_sigma,
         )
+        site = load_site(cfg.world, seed=cfg.seed, center_lat_deg=center_lat, center_lon_deg=center_lon)
         with _progress(f"recording {cfg.world} / {cfg.weather}") as update:
-            summary = record_traverse(cfg, out, path=path, overwrite=overwrite, progress=update)
+            summary = record_traverse(
+                cfg, out, path=path, overwrite=overwrite, progress=update, site=site, shadows=shadows
+            )
         typer.echo(
             f"wrote {summary.frames} frames, {summary.gps_fixes} GPS fixes, {summary.distance_m:.1f} m "
             f"driven to {summary.out_dir}"

@@ -45,12 +45,14 @@ class RecordSummary:
     trajectory_xyz_m: NDArray[np.float64]  # (frames, 3) true base positions at the frame times
 
 
-def load_site(world: str, *, seed: int) -> Site:
-    """A terrain preset by name, or a GeoTIFF DEM by path."""
+def load_site(
+    world: str, *, seed: int, center_lat_deg: float | None = None, center_lon_deg: float | None = None
+) -> Site:
+    """A terrain preset by name, or a GeoTIFF DEM by path (centred on the given point, else its centre)."""
     if world in PRESETS:
         return generate(world, seed=seed)
     if world.lower().endswith((".tif", ".tiff")) or Path(world).exists():
-        return load_dem(world)
+        return load_dem(world, center_lat_deg=center_lat_deg, center_lon_deg=center_lon_deg)
     raise ValueError(f"unknown world {world!r}; expected a preset in {list(PRESETS)} or a GeoTIFF DEM path")
 
 
@@ -77,17 +79,19 @@ def record_traverse(
     overwrite: bool = False,
     progress: Callable[[float], None] | None = None,
     site: Site | None = None,
+    shadows: bool = False,
 ) -> RecordSummary:
     """Simulate ``config.duration_s`` seconds of driving along ``path`` and record it to ``out_dir``.
 
     Writes ``out_dir/bag`` (ROS 2 bag, MCAP), ``terrain.tif``, ``traverse.yaml`` and ``config.yaml``.
-    ``progress`` is called with the completed fraction. ``site`` overrides ``config.world``.
+    ``progress`` is called with the completed fraction. ``site`` overrides ``config.world``;
+    ``shadows`` turns on cast shadows whatever the weather preset says.
     """
     if config.duration_s <= 0:
         raise ValueError(f"duration must be positive, got {config.duration_s} s")
     out = Path(out_dir)
     _check_writable(out)
-    weather = weather_preset(config.weather)
+    weather = weather_preset(config.weather, **({"shadows": True} if shadows else {}))
     site = site if site is not None else load_site(config.world, seed=config.seed)
     rng = np.random.default_rng(config.seed)
     heading = float(rng.uniform(-np.pi, np.pi))
@@ -125,7 +129,8 @@ def record_traverse(
         "control": _steps(CONTROL_RATE_HZ, dt),
     }
     metadata = {
-        "world": config.world if site is None else site.name,
+        "world": config.world,
+        "site": site.name,
         "path": path,
         "weather": weather.model_dump(mode="json"),
         "config": config.model_dump(mode="json"),
