@@ -73,3 +73,20 @@ def test_gps_errors_are_bounded_and_odometry_moves(recorded):
         assert f.covariance_enu_m2[0, 0] == pytest.approx((cfg.gps.sigma_m * f.hdop) ** 2)
     odom = traverse.odometry()
     assert np.linalg.norm(odom[-1].position_m[:2] - odom[0].position_m[:2]) > 1.0
+
+
+def test_demo_figures_draw_the_traverse(recorded, tmp_path):
+    import cv2
+
+    from arcticnav.eval.sim_figures import contact_sheet, traverse_map, truth_panel
+
+    _, out, _, _ = recorded
+    for draw, name in ((contact_sheet, "sheet.png"), (traverse_map, "map.png"), (truth_panel, "truth.png")):
+        png = draw(out, tmp_path / name)
+        image = cv2.imread(str(png))
+        assert image is not None and image.shape[0] > 200 and image.shape[1] > 200
+        assert image.std() > 10  # not a blank canvas
+    # The contact sheet draws the true horizon in red on the frames.
+    sheet = cv2.imread(str(tmp_path / "sheet.png"))
+    red = (sheet[..., 2] > 200) & (sheet[..., 1] < 60) & (sheet[..., 0] < 60)
+    assert red.sum() > 100
