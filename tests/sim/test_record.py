@@ -90,3 +90,14 @@ def test_demo_figures_draw_the_traverse(recorded, tmp_path):
     sheet = cv2.imread(str(tmp_path / "sheet.png"))
     red = (sheet[..., 2] > 200) & (sheet[..., 1] < 60) & (sheet[..., 0] < 60)
     assert red.sum() > 100
+
+
+def test_recorded_traverse_is_a_registered_source(recorded, tmp_path):
+    from arcticnav.io import FrameSource, open_source
+
+    _, out, summary, _ = recorded
+    source = open_source(out)
+    assert isinstance(source, FrameSource)
+    assert sum(1 for _ in source) == summary.frames
+    with pytest.raises(ValueError, match="not a recognised data source"):
+        open_source(tmp_path)
