@@ -108,7 +108,8 @@ class WeatherConfig(_Model):
     )
     sky_zenith_rgb: tuple[float, float, float] = (0.62, 0.66, 0.72)
     sky_horizon_rgb: tuple[float, float, float] = (0.85, 0.86, 0.88)
-    cloud_cover: float = Field(1.0, ge=0, le=1)
+    cloud_cover: float = Field(1.0, ge=0, le=1, description="fraction of the sky under cloud")
+    cloud_rgb: tuple[float, float, float] = (0.80, 0.81, 0.83)
     fog_start_m: float | None = Field(None, gt=0, description="None: no fog")
     fog_end_m: float | None = Field(None, gt=0)
     fog_rgb: tuple[float, float, float] = (0.9, 0.9, 0.92)
@@ -118,16 +119,19 @@ class WeatherConfig(_Model):
 WEATHER_PRESETS: dict[str, WeatherConfig] = {
     "clear": WeatherConfig(
         name="clear", sun_elevation_deg=35.0, sun_strength=0.75, ambient=0.35, sky_light=0.15,
-        sky_zenith_rgb=(0.28, 0.48, 0.80), sky_horizon_rgb=(0.78, 0.85, 0.93), cloud_cover=0.15,
+        sky_zenith_rgb=(0.28, 0.48, 0.80), sky_horizon_rgb=(0.78, 0.85, 0.93), cloud_cover=0.3,
+        cloud_rgb=(0.97, 0.97, 0.98),
     ),
     "overcast": WeatherConfig(name="overcast"),
     "flat_light": WeatherConfig(
         name="flat_light", sun_strength=0.05, ambient=0.85, sky_light=0.08, sky_zenith_rgb=(0.80, 0.81, 0.83),
-        sky_horizon_rgb=(0.88, 0.88, 0.89), fog_start_m=600.0, fog_end_m=6000.0, fog_rgb=(0.86, 0.86, 0.87),
+        sky_horizon_rgb=(0.88, 0.88, 0.89), cloud_rgb=(0.86, 0.86, 0.87), fog_start_m=600.0, fog_end_m=6000.0,
+        fog_rgb=(0.86, 0.86, 0.87),
     ),
     "whiteout": WeatherConfig(
         name="whiteout", sun_strength=0.0, ambient=0.9, sky_light=0.05, sky_zenith_rgb=(0.9, 0.9, 0.91),
-        sky_horizon_rgb=(0.91, 0.91, 0.92), fog_start_m=40.0, fog_end_m=400.0, fog_rgb=(0.91, 0.91, 0.92),
+        sky_horizon_rgb=(0.91, 0.91, 0.92), cloud_rgb=(0.91, 0.91, 0.92), fog_start_m=40.0, fog_end_m=400.0,
+        fog_rgb=(0.91, 0.91, 0.92),
         snow_tint_rgb=(0.97, 0.97, 0.98),
     ),
 }

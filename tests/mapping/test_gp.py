@@ -279,3 +279,11 @@ def test_bad_input_gives_one_line_value_error(make, match):
     with pytest.raises(ValueError, match=match) as info:
         make()
     assert "\n" not in str(info.value)
+
+
+def test_from_config_builds_the_same_model():
+    gp = TerrainGP.from_config({"kernel_terms": [(4.0, 20.0), (50.0, 200.0)], "solver": "scalable",
+                                "domain_m": (0, 100, 0, 100)})
+    assert gp.solver == "scalable" and len(gp.kernel.parts) == 2
+    gp1 = TerrainGP.from_config({"variance_m2": 3.0, "lengthscale_m": 12.0})
+    assert gp1.kernel == SquaredExponential(3.0, 12.0)

@@ -42,3 +42,30 @@ def test_wind_streaks_add_orientation():
         return float(np.hypot(jxx - jyy, 2 * jxy) / (jxx + jyy))
 
     assert coherence(streaky) > coherence(plain) + 0.1
+
+
+def test_skybox_directions_cover_the_sphere_in_mujoco_face_order():
+    from arcticnav.sim.textures import skybox_directions
+
+    d = skybox_directions(16)
+    assert d.shape == (96, 16, 3)
+    assert np.allclose(np.linalg.norm(d, axis=-1), 1.0)
+    # Face centres (rendered check in a MuJoCo prototype): east, west, up, down, south, north.
+    centres = d.reshape(6, 16, 16, 3).mean(axis=(1, 2))
+    expected = [(1, 0, 0), (-1, 0, 0), (0, 0, 1), (0, 0, -1), (0, -1, 0), (0, 1, 0)]
+    for c, e in zip(centres, expected, strict=True):
+        assert np.dot(c / np.linalg.norm(c), e) > 0.99
+
+
+def test_sky_brightens_towards_horizon_and_cloud_cover_is_respected():
+    from arcticnav.sim.textures import sky_texture, skybox_directions
+
+    d = skybox_directions(64)
+    kwargs = dict(zenith_rgb=(0.2, 0.4, 0.8), horizon_rgb=(0.8, 0.85, 0.9), cloud_rgb=(1.0, 1.0, 1.0), face_px=64)
+    clear = sky_texture(cloud_cover=0.0, **kwargs).astype(float)
+    high, low = d[..., 2] > 0.9, (d[..., 2] > 0.02) & (d[..., 2] < 0.1)
+    assert clear[high, 2].mean() > clear[low, 2].mean() - 40  # blue at the zenith
+    assert clear[high, 0].mean() < clear[low, 0].mean() - 60  # less red up high: a gradient
+    cloudy = sky_texture(cloud_cover=0.5, **kwargs).astype(float)
+    white = (cloudy.min(axis=-1) > 200) & (d[..., 2] > 0.3)
+    assert 0.2 < white.sum() / (d[..., 2] > 0.3).sum() < 0.8

@@ -242,7 +242,9 @@ class TerrainEvalConfig:
     solver: str = "scalable"
     optimize: bool = True
     #: initial SE terms (variance [m^2], length scale [m]); two terms = short + long scale (a sum kernel)
-    kernel_terms: tuple[tuple[float, float], ...] = ((10.0, math.sqrt(315.0)), (100.0, 150.0))
+    kernel_terms: tuple[tuple[float, float], ...] = ((10.0, math.sqrt(315.0)), (100.0, 200.0))
+    #: per term: hold its length scale (a regional term one traverse cannot pin down; variance still fitted)
+    fixed_lengthscales: tuple[bool, ...] | None = (False, True)
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     selection: LandmarkSelection = field(default_factory=LandmarkSelection)
@@ -282,9 +284,16 @@ def _kernel_summary(kernel) -> list[dict]:
 
 
 def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None) -> tuple[TerrainGP, float]:
+    from arcticnav.mapping.hyperparameters import fit_hyperparameters
+
     t0 = time.perf_counter()
-    gp = TerrainGP(initial_kernel(cfg), solver=cfg.solver, domain=bounds)
-    gp.fit(elevations=elev, slopes=slopes, optimize=cfg.optimize)
+    kernel, se, sd = initial_kernel(cfg), 1.0, 1.0
+    if cfg.optimize:
+        res = fit_hyperparameters(elev, slopes, kernel=kernel, solver=cfg.solver,
+                                  fixed_lengthscales=cfg.fixed_lengthscales)
+        kernel, se, sd = res.kernel, res.elevation_noise_scale, res.slope_noise_scale
+    gp = TerrainGP(kernel, solver=cfg.solver, domain=bounds, elevation_noise_scale=se, slope_noise_scale=sd)
+    gp.fit(elevations=elev, slopes=slopes)
     return gp, time.perf_counter() - t0
 
 
@@ -404,7 +413,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
         cxy = np.column_stack([cx.ravel(), cy.ravel()])
         sweep = sweep_hyperparameters(elev_q, None, np.geomspace(1.0, 1000.0, 7), np.geomspace(8.0, 400.0, 9),
                                       truth_xy=cxy, truth_z=terrain.elevation(cxy[:, 0], cxy[:, 1]),
-                                      solver=cfg.solver, domain=bounds)
+                                      solver="exact")
         i, j = np.unravel_index(np.nanargmin(sweep.rms_m), sweep.rms_m.shape)
         k, m = np.unravel_index(np.nanargmax(sweep.lml), sweep.lml.shape)
         metrics["sweep"] = {"data": f"landmarks of the first {int(100 * cfg.fractions[0])} % of the path",
@@ -520,3 +529,160 @@ def plot_terrain_eval(out: Path, bounds, truth: FloatArray, path: FloatArray, ob
     fig.tight_layout()
     fig.savefig(out / "std_100.png", dpi=90)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ real data (radar survey)
+
+
+def read_point_shapefile(path: str | Path) -> tuple[FloatArray, dict[str, FloatArray]]:
+    """Points and numeric attributes of an ESRI point shapefile (``.shp`` + ``.dbf``), no GDAL/OGR.
+
+    Returns
+    -------
+    xy : (N, 2) coordinates in the file's CRS (see the ``.prj``)
+    fields : name -> (N,) float64 values of the numeric (N/F) attributes
+    """
+    import struct
+
+    shp = Path(path).with_suffix(".shp")
+    dbf = Path(path).with_suffix(".dbf")
+    for p in (shp, dbf):
+        if not p.is_file():
+            raise ValueError(f"shapefile part not found: {p}")
+    b = shp.read_bytes()
+    if len(b) < 100 or struct.unpack(">i", b[:4])[0] != 9994:
+        raise ValueError(f"{shp} is not a shapefile (bad header)")
+    pts = []
+    o = 100
+    while o + 8 <= len(b):
+        length = struct.unpack(">i", b[o + 4:o + 8])[0] * 2
+        kind = struct.unpack("<i", b[o + 8:o + 12])[0]
+        if kind not in (1, 11, 21):
+            raise ValueError(f"{shp}: expected point records (type 1/11/21), got type {kind}")
+        pts.append(struct.unpack("<2d", b[o + 12:o + 28]))
+        o += 8 + length
+    d = dbf.read_bytes()
+    n = struct.unpack("<I", d[4:8])[0]
+    header_len, rec_len = struct.unpack("<HH", d[8:12])
+    specs = []
+    o = 32
+    while d[o] != 0x0D:
+        specs.append((d[o:o + 11].split(b"\0")[0].decode(), chr(d[o + 11]), d[o + 16]))
+        o += 32
+    fields: dict[str, list[float]] = {name: [] for name, kind, _ in specs if kind in "NF"}
+    for i in range(n):
+        rec = d[header_len + i * rec_len: header_len + (i + 1) * rec_len]
+        pos = 1
+        for name, kind, width in specs:
+            raw = rec[pos:pos + width]
+            pos += width
+            if kind in "NF":
+                try:
+                    fields[name].append(float(raw.strip() or "nan"))
+                except ValueError:
+                    fields[name].append(float("nan"))
+    xy = np.asarray(pts, dtype=np.float64)
+    if len(xy) != n:
+        raise ValueError(f"{shp}: {len(xy)} shapes but {n} attribute records")
+    return xy, {k: np.asarray(v) for k, v in fields.items()}
+
+
+def run_radar_eval(
+    out_dir: str | Path,
+    *,
+    survey_path: str | Path,
+    dem_path: str | Path,
+    block_m: float = 300.0,
+    holdout_frac: float = 0.25,
+    elevation_std_m: float = 1.0,
+    seed: int = 0,
+    solver: str = "scalable",
+    figures: bool = True,
+) -> dict:
+    """GP map from the South Glacier radar-survey surface elevations (``z_dem``), scored on held-out points.
+
+    The survey points (lon/lat) are projected into the DEM's CRS; square blocks of ``block_m`` are held
+    out at random (``holdout_frac`` of the blocks, so the held-out points are not next to training points
+    of the same track); the GP (hyperparameters fitted by eq 75, short + long SE terms) and the Delaunay
+    baseline are fitted on the rest and scored at the held-out points, and the GP over the DEM cells
+    within the survey's convex hull.
+    """
+    import rasterio
+    from pyproj import CRS, Transformer
+
+    from arcticnav.mapping.trimesh import TriMesh
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    lonlat, fields = read_point_shapefile(survey_path)
+    if "z_dem" not in fields:
+        raise ValueError(f"{survey_path}: no z_dem field (have {sorted(fields)})")
+    with rasterio.open(dem_path) as ds:
+        dem = ds.read(1, masked=True).astype(np.float64).filled(np.nan)
+        transform, crs = ds.transform, CRS.from_wkt(ds.crs.to_wkt())
+    tr = Transformer.from_crs(CRS.from_epsg(4326), crs, always_xy=True)
+    ex, ey = tr.transform(lonlat[:, 0], lonlat[:, 1])
+    xy = np.column_stack([ex, ey])
+    z = fields["z_dem"]
+    ok = np.isfinite(z) & np.all(np.isfinite(xy), 1)
+    xy, z = xy[ok], z[ok]
+    rng = np.random.default_rng(seed)
+    blocks = np.floor((xy - xy.min(0)) / block_m).astype(np.int64)
+    keys, inv = np.unique(blocks, axis=0, return_inverse=True)
+    held_blocks = rng.random(keys.shape[0]) < holdout_frac
+    test = held_blocks[inv.reshape(-1)]
+    train = ~test
+    elev = ElevationObs(xy[train], z[train], elevation_std_m**2)
+    lo, hi = xy.min(0) - 200.0, xy.max(0) + 200.0
+    bounds = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+    k0 = SquaredExponential(float(np.var(z)) * 0.05, 100.0) + SquaredExponential(float(np.var(z)), 800.0)
+    t0 = time.perf_counter()
+    gp = TerrainGP(k0, solver=solver, domain=bounds).fit(elevations=elev, optimize=True)
+    fit_s = time.perf_counter() - t0
+    m, s = gp.predict(xy[test])
+    err = m - z[test]
+    mesh = TriMesh.from_observations(elev)
+    tri = mesh.predict(xy[test])
+    both = np.isfinite(tri)
+    # DEM cells inside the survey hull
+    rows, cols = np.indices(dem.shape)
+    cx, cy = rasterio.transform.xy(transform, rows.ravel(), cols.ravel(), offset="center")
+    cells = np.column_stack([np.asarray(cx), np.asarray(cy)])
+    inside = mesh.contains(cells) & np.isfinite(dem.ravel())
+    gm, gs = gp.predict(cells[inside])
+    derr = gm - dem.ravel()[inside]
+    metrics = {
+        "data": {"survey": str(survey_path), "dem": str(dem_path), "n_points": int(len(z)),
+                 "n_train": int(train.sum()), "n_test": int(test.sum()), "block_m": block_m},
+        "gp": {"kernel": _kernel_summary(gp.kernel_), "elevation_noise_scale": gp.elevation_noise_scale_,
+               "lml": gp.log_marginal_likelihood(), "fit_s": fit_s,
+               "rms_heldout_m": float(np.sqrt(np.mean(err**2))),
+               "rms_heldout_in_hull_m": float(np.sqrt(np.mean(err[both] ** 2))) if both.any() else None,
+               "coverage_2std_heldout": float(np.mean(np.abs(err) <= 2 * np.sqrt(s**2 + elevation_std_m**2))),
+               "rms_dem_in_hull_m": float(np.sqrt(np.mean(derr**2))),
+               "coverage_2std_dem_in_hull": float(np.mean(np.abs(derr) <= 2 * gs))},
+        "trimesh": {"rms_heldout_in_hull_m": float(np.sqrt(np.mean((tri[both] - z[test][both]) ** 2)))
+                    if both.any() else None, "heldout_in_hull_frac": float(both.mean())},
+    }
+    (out / "metrics.json").write_text(json.dumps(_jsonable(metrics), indent=2))
+    if figures:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        grid = gp.predict_grid(bounds, 20.0)
+        fig, axes = plt.subplots(1, 2, figsize=(12, 5.5))
+        ext = bounds
+        im = axes[0].imshow(grid.mean, extent=ext, origin="upper", cmap="terrain")
+        axes[0].plot(xy[train, 0], xy[train, 1], "k.", ms=0.5)
+        axes[0].plot(xy[test, 0], xy[test, 1], "r.", ms=0.5)
+        axes[0].set_title("GP map from radar-track surface elevations [m] (red: held out)")
+        fig.colorbar(im, ax=axes[0])
+        im = axes[1].imshow(grid.std, extent=ext, origin="upper", cmap="magma")
+        axes[1].set_title("posterior std [m]")
+        fig.colorbar(im, ax=axes[1])
+        fig.tight_layout()
+        fig.savefig(out / "radar_map.png", dpi=90)
+        plt.close(fig)
+    return metrics

@@ -14,7 +14,8 @@ derivatives of the kernel (eqs 57-61; in directional form, with d = x_i - x_j)::
     cov(f_i,        v.grad f_j) = +(v . d) / l^2 k                                   (eq 60)
     cov(u.grad f_i, v.grad f_j) = ((u . v) / l^2 - (u . d)(v . d) / l^4) k          (eq 61)
 
-Posterior mean and covariance follow eqs 53-55; the log marginal likelihood is eq 75.
+Posterior mean and covariance follow eqs 53-55; the log marginal likelihood is eq 75. A sum of SE
+terms (:class:`SumKernel`, e.g. a local and a regional length scale) is supported by both solvers.
 
 Two solvers share this model:
 
@@ -1228,6 +1229,30 @@ class TerrainGP:
         self.elevation_noise_scale_ = self.elevation_noise_scale
         self.slope_noise_scale_ = self.slope_noise_scale
 
+    @classmethod
+    def from_config(cls, cfg: object) -> TerrainGP:
+        """Build from a config object or mapping (kiss-icp style factory).
+
+        Recognised fields (all optional): ``variance_m2``, ``lengthscale_m`` (or ``kernel_terms``: a list of
+        ``(variance_m2, lengthscale_m)`` pairs for a sum kernel), ``mean``, ``solver``,
+        ``elevation_noise_scale``, ``slope_noise_scale``, ``jitter``, ``domain_m`` (xmin, xmax, ymin, ymax),
+        ``basis_factor``, ``margin_lengthscales``, ``max_basis``. The intended home of these fields is a
+        ``MappingConfig`` model in :mod:`arcticnav.config`.
+        """
+        get = cfg.get if isinstance(cfg, dict) else (lambda k, d=None: getattr(cfg, k, d))
+        terms = get("kernel_terms")
+        if terms:
+            parts = [SquaredExponential(float(a), float(l)) for a, l in terms]
+            kernel: Kernel = parts[0] if len(parts) == 1 else SumKernel(tuple(parts))
+        else:
+            kernel = SquaredExponential(float(get("variance_m2", 10.0)), float(get("lengthscale_m", math.sqrt(315.0))))
+        return cls(kernel=kernel, mean=get("mean", "plane"), solver=get("solver", "exact"),
+                   elevation_noise_scale=float(get("elevation_noise_scale", 1.0)),
+                   slope_noise_scale=float(get("slope_noise_scale", 1.0)), jitter=float(get("jitter", 1e-8)),
+                   domain=get("domain_m"), basis_factor=float(get("basis_factor", 4.5)),
+                   margin_lengthscales=float(get("margin_lengthscales", 2.5)),
+                   max_basis=int(get("max_basis", 6400)))
+
     # -- fitting ------------------------------------------------------------------------------------
 
     def fit(self, elevations: ElevationObs | None = None, slopes: SlopeObs | None = None, *,
@@ -1240,8 +1265,9 @@ class TerrainGP:
         slopes : SlopeObs, optional
             At least one of the two, non-empty.
         optimize : bool
-            First fit variance, length scale and the noise scales by maximising the log marginal
-            likelihood (eq 75; :func:`arcticnav.mapping.hyperparameters.fit_hyperparameters`).
+            First fit variance(s), length scale(s) and the noise scales by maximising the log marginal
+            likelihood (eq 75; :func:`arcticnav.mapping.hyperparameters.fit_hyperparameters`, with its
+            default, coarser basis for the scalable solver), starting from ``kernel``.
 
         Returns
         -------
@@ -1255,7 +1281,6 @@ class TerrainGP:
 
             res = fit_hyperparameters(elevations, slopes, kernel=kernel, mean=self.mean,
                                       solver=self.solver, elevation_noise_scale=se, slope_noise_scale=sd,
-                                      basis_factor=self.basis_factor,
                                       margin_lengthscales=self.margin_lengthscales)
             kernel, se, sd = res.kernel, res.elevation_noise_scale, res.slope_noise_scale
         self._post = self._solve(design, kernel, se, sd)

@@ -180,6 +180,7 @@ def fit_hyperparameters(
     elevation_noise_scale: float = 1.0,
     slope_noise_scale: float = 1.0,
     fit_noise: bool = True,
+    fixed_lengthscales: tuple[bool, ...] | None = None,
     lengthscale_bounds_m: tuple[float, float] = (1.0, 5000.0),
     variance_bounds_m2: tuple[float, float] = (1e-4, 1e7),
     noise_scale_bounds: tuple[float, float] = (1e-3, 1e3),
@@ -204,6 +205,9 @@ def fit_hyperparameters(
         finite-difference gradients (a few thousand rows at most).
     elevation_noise_scale, slope_noise_scale : float
         Starting noise scales (kept fixed if ``fit_noise`` is False).
+    fixed_lengthscales : tuple of bool, optional
+        Per kernel term: keep its length scale at the start value (e.g. a long regional term that the
+        data along one traverse cannot pin down; its variance is still fitted).
     lengthscale_bounds_m, variance_bounds_m2, noise_scale_bounds : (low, high)
         Search box (per term).
     basis_factor, margin_lengthscales :
@@ -231,6 +235,10 @@ def fit_hyperparameters(
     free[-2] = fit_noise and design.n_e > 0
     free[-1] = fit_noise and design.n_d > 0
     l_idx = np.arange(1, 2 * n_parts, 2)
+    if fixed_lengthscales is not None:
+        if len(fixed_lengthscales) != n_parts:
+            raise ValueError(f"fixed_lengthscales needs one flag per kernel term ({n_parts}), got {len(fixed_lengthscales)}")
+        free[l_idx[np.asarray(fixed_lengthscales, dtype=bool)]] = False
 
     def result(x: FloatArray, lml: float, n_eval: int, success: bool, message: str) -> HyperparameterFit:
         return HyperparameterFit(_kernel_from(x, n_parts), math.exp(x[-2]), math.exp(x[-1]), lml, n_eval,
@@ -261,8 +269,9 @@ def fit_hyperparameters(
     success, message = False, "no round run"
     for _round in range(max_rounds):
         lc = np.exp(x[l_idx])
-        l_lo = np.maximum(lc / range_factor, math.exp(lo[1]))
-        l_hi = np.minimum(lc * range_factor, math.exp(hi[1]))
+        widen = np.where(free[l_idx], range_factor, 1.0)
+        l_lo = np.maximum(lc / widen, math.exp(lo[1]))
+        l_hi = np.minimum(lc * widen, math.exp(hi[1]))
         # the basis must resolve the shortest length scale the round may reach and span the longest
         probe = SumKernel(tuple(SquaredExponential(1.0, float(v)) for v in np.concatenate([l_lo, l_hi])))
         basis = HilbertBasis.for_region(region, float(l_lo.min()), basis_factor=basis_factor, max_basis=9000,
@@ -290,8 +299,9 @@ def fit_hyperparameters(
         x[free] = res.x
         lml, success, message = float(-res.fun), bool(res.success), str(res.message)
         ls = x[l_idx]
-        at_low = (ls <= np.log(l_lo) + 0.01) & (l_lo > math.exp(lo[1]) * 1.0001)
-        at_high = (ls >= np.log(l_hi) - 0.01) & (l_hi < math.exp(hi[1]) * 0.9999)
+        moving = free[l_idx]
+        at_low = moving & (ls <= np.log(l_lo) + 0.01) & (l_lo > math.exp(lo[1]) * 1.0001)
+        at_high = moving & (ls >= np.log(l_hi) - 0.01) & (l_hi < math.exp(hi[1]) * 0.9999)
         if not (at_low.any() or at_high.any()):
             break
     else:

@@ -221,3 +221,158 @@ def grid_slopes(
         raise ValueError(f"no grid node has {min_count} or more slope samples")
     nodes_xy = o + uniq[ok] * spacing_m
     return SlopeObs(nodes_xy, mean[ok], var_node[ok])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Camera part (issue 6 item 2): image-plane slopes to world-frame derivative observations, eqs 64-73
+# ----------------------------------------------------------------------------------------------------
+
+__all__ += ["project_pixels_to_ground", "image_slopes_to_world", "slope_samples_from_camera"]
+
+
+def _pixel_rays_world(u_px: NDArray, v_px: NDArray, camera: object, orientation_wxyz: ArrayLike) -> FloatArray:
+    """(N, 3) world rays r = q_C K^-1 (u, v, 1) q_C^-1 (thesis eq 71), unit z in the optical frame."""
+    from arcticnav.geometry import quat_to_matrix
+
+    x = (np.asarray(u_px, np.float64) - camera.cx_px) / camera.fx_px
+    y = (np.asarray(v_px, np.float64) - camera.cy_px) / camera.fy_px
+    rays_c = np.stack([x, y, np.ones_like(x)], axis=-1)
+    return rays_c @ quat_to_matrix(np.asarray(orientation_wxyz, np.float64)).T
+
+
+def project_pixels_to_ground(
+    u_px: ArrayLike,
+    v_px: ArrayLike,
+    *,
+    camera: object,
+    camera_position_m: ArrayLike,
+    camera_orientation_wxyz: ArrayLike,
+    ground_point_m: ArrayLike,
+    ground_normal: ArrayLike = (0.0, 0.0, 1.0),
+    max_range_m: float = np.inf,
+) -> FloatArray:
+    """World points where pixel rays meet the locally planar ground (thesis eqs 70-73).
+
+    The plane passes through ``ground_point_m`` (``x_t``, e.g. the rover's contact point) with normal
+    ``ground_normal`` (eq 70: ``n = q_t z q_t^-1``, the rover's up axis; world up by default). For
+    each pixel the ray ``r`` (eq 71) gives ``d = -(n.x_C - n.x_t) / (n.r)`` (eq 72, with ``r``
+    unnormalised, so ``d`` is a ray parameter) and ``x_P = x_C + d r`` (eq 73).
+
+    Parameters
+    ----------
+    u_px, v_px : (N,) pixel column, row.
+    camera : CameraModel (fx, fy, cx, cy).
+    camera_position_m : (3,) optical centre in world ENU [m].
+    camera_orientation_wxyz : (4,) optical frame in world ENU (Hamilton).
+    ground_point_m : (3,) a point of the ground plane, world ENU [m].
+    ground_normal : (3,) plane normal in world ENU (need not be unit).
+    max_range_m : points farther than this from the camera are NaN.
+
+    Returns
+    -------
+    (N, 3) float64 world points [m]; NaN where the ray does not meet the plane in front of the camera.
+    """
+    rays = _pixel_rays_world(np.ravel(u_px), np.ravel(v_px), camera, camera_orientation_wxyz)
+    n = np.asarray(ground_normal, np.float64)
+    n = n / np.linalg.norm(n)
+    xc = np.asarray(camera_position_m, np.float64).reshape(3)
+    xt = np.asarray(ground_point_m, np.float64).reshape(3)
+    nr = rays @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = -(n @ xc - n @ xt) / nr
+    pts = xc + d[:, None] * rays
+    bad = ~(d > 0) | (np.linalg.norm(pts - xc, axis=1) > max_range_m)
+    pts[bad] = np.nan
+    return pts
+
+
+def image_slopes_to_world(
+    slope_deg: ArrayLike,
+    u_px: ArrayLike,
+    v_px: ArrayLike,
+    *,
+    camera: object,
+    camera_orientation_wxyz: ArrayLike,
+    var_deg2: ArrayLike | None = None,
+    along_ray_std: float = 0.0,
+) -> tuple[FloatArray, FloatArray]:
+    """World-frame derivatives (dz/dx, dz/dy) of image-plane slopes, with propagated covariance.
+
+    The patch is the level plane rolled by the slope ``s`` about the pixel's horizontal ray direction
+    (eqs 64-66, with DESIGN.md's slope axis ``r = normalize(ray x up)``): normal ``n = cos(s) up -
+    sin(s) r``, so (eqs 68-69) ``dz/dx = -n_x / n_z = tan(s) r_x`` and ``dz/dy = tan(s) r_y``. The
+    slope along the ray is not observed and is taken as 0, with standard deviation ``along_ray_std``
+    (a tan value) along the horizontal ray direction ``h``. Covariance through the Jacobian
+    ``d(dzdxy)/ds = sec^2(s) r``: ``C = sec^4(s) var_s r r^T + along_ray_std^2 h h^T``.
+
+    Parameters
+    ----------
+    slope_deg : (N,) image-plane slope estimates [deg] (NaN allowed: NaN out).
+    u_px, v_px : (N,) pixels.
+    camera : CameraModel.
+    camera_orientation_wxyz : (4,) optical frame relative to world ENU (or any z-up frame).
+    var_deg2 : (N,) or scalar slope variance [deg^2]; None: 0.
+    along_ray_std : prior std of the unobserved along-ray derivative [m/m].
+
+    Returns
+    -------
+    dzdxy : (N, 2) float64 [m/m], world x, y.
+    cov : (N, 2, 2) float64 [(m/m)^2].
+    """
+    s = np.radians(np.ravel(np.asarray(slope_deg, np.float64)))
+    rays = _pixel_rays_world(np.ravel(u_px), np.ravel(v_px), camera, camera_orientation_wxyz)
+    r = np.stack([rays[:, 1], -rays[:, 0]], axis=-1)  # (ray x up), horizontal, to the right
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r /= np.linalg.norm(r, axis=-1, keepdims=True)
+    h = np.stack([-r[:, 1], r[:, 0]], axis=-1)  # horizontal ray direction (forward)
+    t = np.tan(s)
+    dzdxy = t[:, None] * r
+    var_s = np.zeros_like(s) if var_deg2 is None else np.radians(1.0) ** 2 * np.broadcast_to(
+        np.asarray(var_deg2, np.float64), s.shape)
+    sec2 = 1.0 + t * t
+    cov = (sec2 * sec2 * var_s)[:, None, None] * r[:, :, None] * r[:, None, :]
+    cov = cov + along_ray_std**2 * h[:, :, None] * h[:, None, :]
+    return dzdxy, cov
+
+
+def slope_samples_from_camera(
+    slope_deg: ArrayLike,
+    var_deg2: ArrayLike,
+    *,
+    camera: object,
+    camera_position_m: ArrayLike,
+    camera_orientation_wxyz: ArrayLike,
+    ground_point_m: ArrayLike,
+    ground_normal: ArrayLike = (0.0, 0.0, 1.0),
+    stride_px: int = 8,
+    min_range_m: float = 1.5,
+    max_range_m: float = 15.0,
+    along_ray_std: float = 0.1,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A dense (H, W) slope field to world samples ``(xy, dzdxy, var)`` for :func:`grid_slopes`.
+
+    Pixels on a ``stride_px`` grid with finite slope are projected to the ground plane
+    (:func:`project_pixels_to_ground`, eqs 70-73) and their slopes turned into world derivatives
+    (:func:`image_slopes_to_world`, eqs 64-69); samples outside ``[min_range_m, max_range_m]`` are
+    dropped. ``var`` is the diagonal of the propagated covariance, (N, 2) [(m/m)^2].
+    """
+    field = np.asarray(slope_deg, np.float64)
+    var_f = np.broadcast_to(np.asarray(var_deg2, np.float64), field.shape)
+    if field.ndim != 2:
+        raise ValueError(f"slope field must be (H, W), got {field.shape}")
+    vv, uu = np.mgrid[stride_px // 2 : field.shape[0] : stride_px, stride_px // 2 : field.shape[1] : stride_px]
+    s = field[vv, uu].ravel()
+    var = var_f[vv, uu].ravel()
+    u, v = uu.ravel().astype(np.float64), vv.ravel().astype(np.float64)
+    ok = np.isfinite(s) & np.isfinite(var)
+    u, v, s, var = u[ok], v[ok], s[ok], var[ok]
+    pts = project_pixels_to_ground(u, v, camera=camera, camera_position_m=camera_position_m,
+                                   camera_orientation_wxyz=camera_orientation_wxyz,
+                                   ground_point_m=ground_point_m, ground_normal=ground_normal,
+                                   max_range_m=max_range_m)
+    rng = np.linalg.norm(pts - np.asarray(camera_position_m, np.float64), axis=1)
+    keep = np.isfinite(rng) & (rng >= min_range_m)
+    dzdxy, cov = image_slopes_to_world(s[keep], u[keep], v[keep], camera=camera,
+                                       camera_orientation_wxyz=camera_orientation_wxyz,
+                                       var_deg2=var[keep], along_ray_std=along_ray_std)
+    return pts[keep, :2], dzdxy, np.stack([cov[:, 0, 0], cov[:, 1, 1]], axis=1)

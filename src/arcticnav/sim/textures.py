@@ -145,3 +145,60 @@ def mountain_texture(
     rock_rgb = np.array([0.30, 0.29, 0.30], dtype=np.float32) * (1.0 + 0.25 * noise[..., None])
     rgb = snow * (1.0 - rock[..., None]) + rock_rgb * rock[..., None]
     return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def skybox_directions(face_px: int) -> NDArray[np.float64]:
+    """(6 face_px, face_px, 3) world ENU unit view directions of MuJoCo's skybox texels.
+
+    MuJoCo stores the skybox as the six faces of an OpenGL cube map (+X, -X, +Y, -Y, +Z, -Z) and draws
+    it with z up: OpenGL (x, y, z) is world (east, up, south). Checked by rendering marked faces.
+    """
+    c = (np.arange(face_px) + 0.5) / face_px * 2.0 - 1.0
+    tc, sc = np.meshgrid(c, c, indexing="ij")  # texel row -> t, column -> s
+    one = np.ones_like(sc)
+    faces = [
+        (one, -tc, -sc), (-one, -tc, sc), (sc, one, tc), (sc, -one, -tc), (sc, -tc, one), (-sc, -tc, -one)
+    ]
+    gl = np.concatenate([np.stack(f, axis=-1) for f in faces], axis=0)
+    world = np.stack([gl[..., 0], -gl[..., 2], gl[..., 1]], axis=-1)
+    return world / np.linalg.norm(world, axis=-1, keepdims=True)
+
+
+def sky_texture(
+    *,
+    zenith_rgb: tuple[float, float, float],
+    horizon_rgb: tuple[float, float, float],
+    cloud_cover: float,
+    cloud_rgb: tuple[float, float, float],
+    face_px: int = 256,
+    seed: int = 0,
+) -> U8Image:
+    """Skybox: a zenith-to-horizon gradient under a flat cloud deck of the given cover (0-1).
+
+    Clouds are band-limited noise on a horizontal plane seen in perspective, so they crowd and thin
+    towards the horizon as real cloud decks do; a full cover leaves a mottled overcast.
+    """
+    import cv2
+
+    d = skybox_directions(face_px)
+    up = np.clip(d[..., 2], 0.0, 1.0)
+    t = np.clip(up / np.sin(np.radians(50.0)), 0.0, 1.0)
+    t = t * t * (3.0 - 2.0 * t)
+    sky = (1.0 - t)[..., None] * np.asarray(horizon_rgb) + t[..., None] * np.asarray(zenith_rgb)
+    n = 1024
+    noise = periodic_noise(n, np.random.default_rng(seed + 3), [NoiseBand(1.0, 1.0 / n, 0.02, exponent=1.2)])
+    height = 0.5 * n  # cloud deck height in noise pixels: two deck heights across one tile
+    z = np.maximum(d[..., 2], 0.02)
+    u = (d[..., 0] / z * height) % n
+    v = (d[..., 1] / z * height) % n
+    sample = cv2.remap(noise, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    if cloud_cover >= 0.999:
+        density = np.full(sample.shape, 0.95) + 0.05 * np.tanh(sample)
+    else:
+        threshold = float(np.quantile(noise, 1.0 - cloud_cover)) if cloud_cover > 0 else np.inf
+        density = np.clip((sample - threshold) / 0.6, 0.0, 1.0)
+    density *= np.clip(d[..., 2] / 0.03, 0.0, 1.0)  # no cloud below the horizon
+    shade = 1.0 - 0.12 * np.clip(sample, 0.0, 2.0) / 2.0  # thicker cloud, darker base
+    cloud = np.asarray(cloud_rgb) * shade[..., None]
+    rgb = sky * (1.0 - density[..., None]) + cloud * density[..., None]
+    return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)

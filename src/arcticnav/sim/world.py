@@ -47,6 +47,7 @@ LOD_HIDDEN_GROUP = 5  # tiles switched off for the current frame
 LOD_BLOCK_CELLS = 48  # tile side in grid cells
 LOD_STRIDE = 4  # coarse tiles keep every 4th node
 LOD_FINE_RADIUS_M = 60.0  # tiles closer than this to the camera are drawn at full resolution
+SKY_FACE_PX = 256  # skybox face size [texels]
 LOD_COARSE_DROP_M = 0.005  # [m] breaks the depth tie in the overlap strips in favour of fine tiles
 
 
@@ -188,8 +189,7 @@ def _world_xml(
     <rgba fog="{_rgb(weather.fog_rgb)} 1" haze="{_rgb(weather.fog_rgb)} 1"/>
   </visual>
   <asset>
-    <texture name="sky" type="skybox" builtin="gradient" rgb1="{_rgb(weather.sky_zenith_rgb)}"
-             rgb2="{_rgb(weather.sky_horizon_rgb)}" width="64" height="384"/>
+    <texture name="sky" type="skybox" builtin="flat" rgb1="1 1 1" width="{SKY_FACE_PX}" height="{SKY_FACE_PX}"/>
     <texture name="snow" type="2d" builtin="flat" width="{n}" height="{n}" rgb1="1 1 1"/>
     <texture name="ice" type="2d" builtin="flat" width="{n}" height="{n}" rgb1="1 1 1"/>
     <texture name="water" type="2d" builtin="flat" width="256" height="256" rgb1="1 1 1"/>
@@ -277,6 +277,14 @@ class World:
             hid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_HFIELD, h.name)
             adr, size = self.model.hfield_adr[hid], self.model.hfield_nrow[hid] * self.model.hfield_ncol[hid]
             self.model.hfield_data[adr : adr + size] = h.normalised()
+        _set_texture(
+            self.model, "sky",
+            textures.sky_texture(
+                zenith_rgb=weather.sky_zenith_rgb, horizon_rgb=weather.sky_horizon_rgb,
+                cloud_cover=weather.cloud_cover, cloud_rgb=weather.cloud_rgb, face_px=SKY_FACE_PX,
+                seed=textures_cfg.seed,
+            ),
+        )
         snow = textures.snow_texture(textures_cfg, weather.snow_tint_rgb)
         _set_texture(self.model, "snow", snow)
         _set_texture(self.model, "ice", textures.ice_texture(textures_cfg))

@@ -1,0 +1,146 @@
+"""Tests of the visual slope estimates (thesis 3.2) on analytically rendered textured planes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arcticnav.eval.slope import render_textured_plane
+from arcticnav.types import CameraModel
+from arcticnav.vision.slope import (
+    camera_orientation_from_roll_pitch,
+    dense_slopes,
+    slope_from_orientation,
+    sparse_slopes,
+    up_in_optical,
+)
+
+CAM = CameraModel.from_fovy(640, 480, 45.0)
+
+
+def _plane(roll_deg: float, **kw):
+    kw.setdefault("camera", CAM)
+    kw.setdefault("wavelengths_m", (0.01, 0.25))
+    kw.setdefault("n_waves", 400)
+    return render_textured_plane(np.radians(roll_deg), **kw)
+
+
+def _u8(img: np.ndarray) -> np.ndarray:
+    return np.clip(img * 255, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def planes():
+    return {r: _plane(r, rng=np.random.default_rng(i)) for i, r in enumerate((-25, 0, 12, 25))}
+
+
+@pytest.mark.parametrize("roll_deg", [-25, 0, 12, 25])
+def test_dense_rolled_plane_gives_its_roll(planes, roll_deg):
+    pr = planes[roll_deg]
+    d = dense_slopes(_u8(pr.image), pr.mask, camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    ctl = pr.mask & (pr.range_m > 1.5) & (pr.range_m < 15)
+    err = d.slope_deg[ctl] - pr.slope_deg[ctl]
+    assert np.isfinite(err).mean() > 0.99
+    assert abs(np.nanmedian(err)) < 1.5
+    # the centre column reads the roll itself (there the truth equals the roll)
+    centre = ctl & (np.abs(np.arange(640) - 319.5) < 40)[None, :]
+    assert abs(np.nanmedian(d.slope_deg[centre]) - roll_deg) < 1.5
+    assert np.nanstd(err) < 2.5
+
+
+def test_correction_beats_the_direct_reading(planes):
+    pr = planes[25]
+    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    corr = dense_slopes(_u8(pr.image), pr.mask, **args).slope_deg
+    raw = dense_slopes(_u8(pr.image), pr.mask, correct=False, **args).slope_deg
+    corner = pr.mask & (pr.range_m < 3) & (np.arange(640) > 540)[None, :]
+    e_corr = np.nanmedian(np.abs(corr[corner] - pr.slope_deg[corner]))
+    e_raw = np.nanmedian(np.abs(raw[corner] - pr.slope_deg[corner]))
+    assert e_corr < 2.0 < e_raw
+
+
+def test_orientation_inversion_is_exact_on_the_model():
+    """The forward model (minor eigenvector of M(n)) inverted through slope_from_orientation."""
+    up = up_in_optical(camera_orientation_from_roll_pitch(np.radians(4), np.radians(12)))
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        u, v = rng.uniform(0, 639), rng.uniform(300, 479)
+        s = np.radians(rng.uniform(-30, 30))
+        x, y = (u - CAM.cx_px) / CAM.fx_px, (v - CAM.cy_px) / CAM.fy_px
+        d = np.array([x, y, 1.0])
+        r = np.cross(d, up)
+        r /= np.linalg.norm(r)
+        n = np.cos(s) * up - np.sin(s) * r
+        p = np.array([[CAM.fx_px, 0, -CAM.fx_px * x], [0, CAM.fy_px, -CAM.fy_px * y]])
+        m = p @ (np.eye(3) - np.outer(n, n)) @ p.T
+        w, vec = np.linalg.eigh(m)
+        f = vec[:, 0]  # minor eigenvector: the dominant gradient direction
+        got = slope_from_orientation(np.array([np.arctan2(f[1], f[0])]), np.array([u]), np.array([v]),
+                                     camera=CAM, up_optical=up)
+        assert got[0] == pytest.approx(np.degrees(s), abs=1e-6)
+
+
+def test_camera_roll_is_taken_from_gravity():
+    """A level plane seen by a rolled camera has zero slope relative to gravity."""
+    pr = _plane(0.0, camera_roll_rad=np.radians(8.0), rng=np.random.default_rng(7))
+    d = dense_slopes(_u8(pr.image), pr.mask, camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    ctl = pr.mask & (pr.range_m > 1.5) & (pr.range_m < 15)
+    assert abs(np.nanmedian(d.slope_deg[ctl])) < 1.5
+    level = dense_slopes(_u8(pr.image), pr.mask, camera=pr.camera)  # wrongly assumed level
+    assert abs(np.nanmedian(level.slope_deg[ctl])) > 4.0
+
+
+@pytest.mark.parametrize("roll_deg", [-25, 0, 25])
+def test_sparse_rolled_plane(planes, roll_deg):
+    pr = planes[roll_deg]
+    sp = sparse_slopes(_u8(pr.image), pr.mask, camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    truth = pr.slope_deg[sp.v_px.astype(int), sp.u_px.astype(int)]
+    assert sp.slope_deg.size > 20
+    assert abs(np.nanmedian(sp.slope_deg - truth)) < 2.0
+    assert np.all(sp.votes >= 0)
+    assert np.all(np.isnan(sp.field_deg[~pr.mask]))
+
+
+def test_masked_out_pixels_are_nan(planes):
+    pr = planes[12]
+    mask = pr.mask.copy()
+    mask[:, :200] = False
+    d = dense_slopes(_u8(pr.image), mask, camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    assert np.all(np.isnan(d.slope_deg[~mask]))
+    assert np.all(np.isnan(d.variance_deg2[~mask]))
+    assert np.isfinite(d.slope_deg[mask]).mean() > 0.99
+    assert np.all(d.variance_deg2[np.isfinite(d.slope_deg)] > 0)
+    assert d.slope_deg.dtype == np.float32
+
+
+def test_float_image_and_inputs_unchanged(planes):
+    pr = planes[0]
+    img = pr.image.copy()
+    mask = pr.mask.copy()
+    d = dense_slopes(img, mask, camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    assert np.isfinite(d.slope_deg[mask]).mean() > 0.99
+    np.testing.assert_array_equal(img, pr.image)
+    np.testing.assert_array_equal(mask, pr.mask)
+
+
+def test_bad_input():
+    img = np.zeros((480, 640, 3), np.uint8)
+    mask = np.ones((480, 640), bool)
+    with pytest.raises(ValueError, match="uint8"):
+        dense_slopes(img.astype(np.int32), mask, camera=CAM)
+    with pytest.raises(ValueError, match="shape"):
+        dense_slopes(img, mask[:-1], camera=CAM)
+    with pytest.raises(ValueError, match="intrinsics"):
+        dense_slopes(img, mask)
+    with pytest.raises(ValueError, match="640x480"):
+        dense_slopes(img[:100], mask[:100], camera=CAM)
+    with pytest.raises(ValueError, match="uint8"):
+        sparse_slopes(np.zeros((4, 4, 2)), camera=CAM)
+    # no ground pixels: all-NaN, no crash
+    d = dense_slopes(img, np.zeros_like(mask), camera=CAM)
+    assert np.all(np.isnan(d.slope_deg))
+    sp = sparse_slopes(img, np.zeros_like(mask), camera=CAM)
+    assert sp.slope_deg.size == 0 and np.all(np.isnan(sp.field_deg))
+    # a textureless image: no orientation, NaN rather than garbage
+    d = dense_slopes(img, mask, camera=CAM)
+    assert np.all(np.isnan(d.slope_deg))
