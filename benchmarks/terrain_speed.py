@@ -140,7 +140,7 @@ def job_hyperfit(repeats: int) -> dict:
     times, res = [], None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        res = fit_hyperparameters(elev, slopes, kernel=SquaredExponential_guess(kernel), solver="scalable")
+        res = fit_hyperparameters(elev, slopes, kernel=_start_kernel(kernel), solver="scalable")
         times.append(time.perf_counter() - t0)
     return {"median_s": statistics.median(times), "times_s": times, "variance_m2": res.kernel.variance,
             "lengthscale_m": res.kernel.lengthscale, "elevation_noise_scale": res.elevation_noise_scale,
@@ -148,16 +148,23 @@ def job_hyperfit(repeats: int) -> dict:
             "peak_rss_mb": _peak_rss_mb()}
 
 
-def SquaredExponential_guess(kernel):  # noqa: N802 - start the fit away from the answer
+def _start_kernel(kernel):
+    """Start the fit away from the benchmark kernel: 0.3 x its variance, 1.6 x its length scale."""
     from arcticnav.mapping import SquaredExponential
 
     return SquaredExponential(kernel.variance * 0.3, kernel.lengthscale * 1.6)
 
 
-def job_tiled(workers: int) -> dict:
+def job_tiled(workers: int, out_dir: str) -> dict:
     from arcticnav.mapping.tiled import benchmark_problem, run_tiled_benchmark
 
-    return run_tiled_benchmark(benchmark_problem(), n_workers=workers)
+    t0 = time.perf_counter()
+    problem = benchmark_problem()
+    setup_s = time.perf_counter() - t0
+    res = run_tiled_benchmark(problem, n_workers=workers, out_dir=out_dir)
+    res["setup_s"] = setup_s
+    res["driver_peak_rss_mb"] = _peak_rss_mb()
+    return res
 
 
 def _child(name: str, kwargs: dict, queue) -> None:
@@ -185,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference", default=None, help="exact reference .npz (default: in --out, by problem hash)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--skip-hyperfit", action="store_true")
+    ap.add_argument("--skip-scalable", action="store_true", help="only the other jobs (e.g. --tiled)")
     ap.add_argument("--tiled", action="store_true", help="also run the 1M-observation 10 km tiled map")
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
@@ -196,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     ref_path = Path(args.reference) if args.reference else out / f"exact_reference_{key}.npz"
     results: dict = {
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
-                    "numpy": np.__version__},
+                    "numpy": np.__version__, "load_average_start": os.getloadavg()},
         "problem": {"n_elevations": len(elev), "n_slope_nodes": len(slopes), "n_rows": len(elev) + 2 * len(slopes),
                     "grid_cells": 600 * 600, "lengthscale_m": LENGTHSCALE_M, "variance_m2": VARIANCE_M2,
                     "hash": key},
@@ -214,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
                                   "lml": float(ref["lml"])}
 
     scal_path = out / "scalable_map.npz"
-    results["scalable"] = run_job("scalable", repeats=args.repeats, save=str(scal_path))
+    results["scalable"] = (run_job("scalable", repeats=args.repeats, save=str(scal_path)) if not args.skip_scalable
+                           else {"error": "skipped"})
     if "error" not in results["scalable"]:
         sm = np.load(scal_path)
         d = sm["mean"] - ref["mean"]
@@ -236,10 +245,11 @@ def main(argv: list[str] | None = None) -> int:
         results["hyperfit"] = run_job("hyperfit", repeats=max(1, min(args.repeats, 3)))
         print(f"  hyperfit: {results['hyperfit']}", flush=True)
     if args.tiled:
-        results["tiled"] = run_job("tiled", workers=args.workers)
+        results["tiled"] = run_job("tiled", workers=args.workers, out_dir=str(out / "tiled_map"))
         print(f"  tiled: {results['tiled']}", flush=True)
 
     (out / "results.json").write_text(json.dumps(results, indent=2))
+    results["load_average_end"] = os.getloadavg()
     print(f"wrote {out / 'results.json'}")
     s = results["scalable"]
     if "error" not in s:
