@@ -95,3 +95,44 @@ def test_console_script_exit_code(tmp_path):
     )
     assert proc.returncode == 1
     assert proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith("error: ")
+
+
+def _snow_scene(path: Path) -> None:
+    import cv2
+
+    rng = np.random.default_rng(0)
+    image = np.full((120, 160, 3), 235, dtype=np.uint8)
+    image[:40] = (150, 170, 200)  # sky above row 40
+    image[40:] = np.clip(235 + rng.normal(0, 12, (80, 160, 3)), 0, 255).astype(np.uint8)
+    cv2.imwrite(str(path), image[..., ::-1])
+
+
+def test_horizon_command_writes_mask_and_overlay(tmp_path):
+    import cv2
+
+    _snow_scene(tmp_path / "scene.png")
+    result = RUNNER.invoke(app, ["horizon", str(tmp_path / "scene.png"), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 0, result.output
+    mask = cv2.imread(str(tmp_path / "out" / "scene_mask.png"), cv2.IMREAD_GRAYSCALE)
+    assert mask.shape == (120, 160) and set(np.unique(mask)) <= {0, 255}
+    assert mask[100].mean() > 200 and mask[10].mean() < 50  # ground below, sky above
+    assert (tmp_path / "out" / "scene_overlay.png").exists()
+
+
+def test_slope_command_writes_float32_field(tmp_path):
+    _snow_scene(tmp_path / "scene.png")
+    args = ["slope", str(tmp_path / "scene.png"), "--fx", "150", "--fy", "150", "--cx", "79.5", "--cy", "59.5",
+            "--out", str(tmp_path / "out")]
+    result = RUNNER.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    field = np.load(tmp_path / "out" / "scene_slope.npy")
+    assert field.shape == (120, 160) and field.dtype == np.float32
+    assert np.all(np.isnan(field[:30]))  # the sky is not ground
+
+
+@pytest.mark.parametrize("command", ["horizon", "slope"])
+def test_image_commands_reject_unreadable_images(tmp_path, command):
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not an image")
+    extra = ["--fx", "1", "--fy", "1", "--cx", "1", "--cy", "1"] if command == "slope" else []
+    _one_error_line(RUNNER.invoke(app, [command, str(bad), *extra, "--out", str(tmp_path / "o")]), "bad.png")

@@ -13,9 +13,14 @@ from typing import Annotated
 
 import typer
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0] if __doc__ else None)
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True,
+    help="arcticnav: vision-based navigation for low-cost glacier rovers, and its glacier simulator.",
+)
 sim_app = typer.Typer(no_args_is_help=True, help="Glacier simulator: record traverses with ground truth.")
 app.add_typer(sim_app, name="sim")
+eval_app = typer.Typer(no_args_is_help=True, help="Thesis experiments on simulated and real data: figures + metrics.json.")
+app.add_typer(eval_app, name="eval")
 
 @app.callback()
 def _main(
@@ -134,6 +139,78 @@ def demo(
         typer.echo(f"traverse: {traverse} ({summary.frames} frames, {summary.distance_m:.1f} m)")
         typer.echo(f"contact sheet: {sheet}")
         typer.echo(f"map: {top}")
+
+
+@app.command()
+def horizon(
+    ctx: typer.Context,
+    images: Annotated[list[Path], typer.Argument(help="image files (any size, RGB or grey)")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    mode: Annotated[str, typer.Option(help="ground (traversable foreground) | sky (skyline)")] = "ground",
+) -> None:
+    """Horizon-line extraction (thesis 3.1.4): <stem>_mask.png (255 = below the horizon), <stem>_overlay.png."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.roi import run_horizon_cli
+
+        if mode not in ("ground", "sky"):
+            raise ValueError(f"--mode must be 'ground' or 'sky', got {mode!r}")
+        written = run_horizon_cli(images, mode, out)
+        typer.echo(f"wrote {len(written)} files to {out}")
+
+
+@app.command()
+def slope(
+    ctx: typer.Context,
+    images: Annotated[list[Path], typer.Argument(help="image files")],
+    fx: Annotated[float, typer.Option(help="focal length x [px]")],
+    fy: Annotated[float, typer.Option(help="focal length y [px]")],
+    cx: Annotated[float, typer.Option(help="principal point x [px]")],
+    cy: Annotated[float, typer.Option(help="principal point y [px]")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    roll_deg: Annotated[float, typer.Option(help="camera roll relative to gravity [deg]")] = 0.0,
+    pitch_deg: Annotated[float, typer.Option(help="camera pitch relative to gravity, + down [deg]")] = 0.0,
+) -> None:
+    """Dense image-plane slope from texture (thesis 3.2.3): <stem>_slope.npy (deg, NaN off ground), overlay."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.slope import run_slope_cli
+
+        written = run_slope_cli(
+            images, fx=fx, fy=fy, cx=cx, cy=cy, roll_deg=roll_deg, pitch_deg=pitch_deg, out_dir=out
+        )
+        typer.echo(f"wrote {len(written)} files to {out}")
+
+
+@eval_app.command("roi")
+def eval_roi(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/eval/roi"),
+    images: Annotated[Path | None, typer.Option(help="folder of real photos (with --masks)")] = None,
+    masks: Annotated[Path | None, typer.Option(help="folder of masks: PNG 255 = ground, or row-per-column txt")] = None,
+    mode: Annotated[str, typer.Option(help="mode for the real photos: sky | ground")] = "sky",
+    frames: Annotated[int, typer.Option(help="frames per simulated site")] = 100,
+) -> None:
+    """Region of interest (thesis 3.1.5, Figure 24, Table 2): HL and the five baselines."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.roi import run_roi_eval
+
+        if (images is None) != (masks is None):
+            raise ValueError("--images and --masks go together")
+        run_roi_eval(out, images=images, masks=masks, mode=mode, n_frames=frames)
+        typer.echo(f"wrote {out / 'metrics.json'}")
+
+
+@eval_app.command("slope")
+def eval_slope(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/eval/slope"),
+    frames: Annotated[int, typer.Option(help="frames per site and weather")] = 100,
+) -> None:
+    """Slope from texture (thesis 3.2.3, Figures 30 and 34): accuracy per method, site and range."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.slope import run_slope_eval
+
+        run_slope_eval(out, n_frames=frames)
+        typer.echo(f"wrote {out / 'metrics.json'}")
 
 
 def main() -> None:

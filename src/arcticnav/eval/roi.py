@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from arcticnav.io.images import read_image
 from arcticnav.types import CameraModel, Pose
 from arcticnav.vision.horizon import extract_horizon, mask_from_rows, rows_from_mask
 from arcticnav.vision.segment_baselines import GaussianMixtureSegmenter, Segmenter, make_segmenters
@@ -327,14 +328,7 @@ def run_horizon_cli(images: list[str | Path], mode: str, out_dir: str | Path) ->
     out.mkdir(parents=True, exist_ok=True)
     written = []
     for p in map(Path, images):
-        data = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-        if data is None:
-            raise ValueError(f"cannot read image {p}: expected a PNG/JPEG/TIFF file")
-        if data.dtype == np.uint16:
-            data = (data >> 8).astype(np.uint8)
-        if data.ndim == 3 and data.shape[2] == 4:
-            data = data[..., :3]
-        image = cv2.cvtColor(data, cv2.COLOR_BGR2RGB) if data.ndim == 3 else data
+        image = read_image(p)
         result = extract_horizon(image, mode=mode)
         m, o = out / f"{p.stem}_mask.png", out / f"{p.stem}_overlay.png"
         cv2.imwrite(str(m), result.mask.astype(np.uint8) * 255)

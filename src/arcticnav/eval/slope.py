@@ -1,6 +1,5 @@
-"""Accuracy study of the visual slope estimates on the simulator (thesis 3.2.2-3.2.3, issue 6 item 3).
-
-Placeholder header; completed below.
+"""Accuracy study of the visual slope estimates on the simulator (thesis 3.2.2-3.2.3, issue 6 item 3),
+and the ``arcticnav slope`` tool for users' images.
 """
 
 from __future__ import annotations
@@ -408,3 +407,48 @@ def _variance_table(samples: dict[str, NDArray]) -> dict:
             row.append(float(np.std(e[s] - t[s])) if s.sum() > 50 else None)
         table["std_deg"][f"{lo:g}-{hi:g}m"] = row
     return table
+
+
+def run_slope_cli(
+    images: list[str | Path],
+    *,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    roll_deg: float = 0.0,
+    pitch_deg: float = 0.0,
+    out_dir: str | Path,
+) -> list[Path]:
+    """``arcticnav slope IMAGE... --fx --fy --cx --cy [--roll-deg --pitch-deg] --out DIR``.
+
+    Per image: ``<stem>_slope.npy`` (float32 image-plane slope [deg], NaN off the ground) and
+    ``<stem>_overlay.png``. The ground is the horizon extractor's mask (thesis 3.2.1) given the camera's
+    roll and pitch relative to gravity (level by default). Returns the written paths.
+    """
+    import cv2
+
+    from arcticnav.io.images import read_image
+    from arcticnav.vision.horizon import extract_horizon
+    from arcticnav.vision.slope import camera_orientation_from_roll_pitch, dense_slopes
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    orientation = camera_orientation_from_roll_pitch(np.radians(roll_deg), np.radians(pitch_deg))
+    for path in map(Path, images):
+        image = read_image(path)
+        h, w = image.shape[:2]
+        camera = CameraModel(w, h, fx, fy, cx, cy)
+        ground = extract_horizon(image, mode="ground", camera=camera, pose=Pose(np.zeros(3), orientation)).mask
+        slope = dense_slopes(image, ground, camera=camera, camera_orientation_wxyz=orientation).slope_deg
+        npy, png = out / f"{path.stem}_slope.npy", out / f"{path.stem}_overlay.png"
+        np.save(npy, slope.astype(np.float32))
+        rgb = image if image.ndim == 3 else np.repeat(image[..., None], 3, axis=-1)
+        colour = cv2.applyColorMap(np.clip((np.nan_to_num(slope) + 15.0) / 30.0 * 255.0, 0, 255).astype(np.uint8),
+                                   cv2.COLORMAP_COOL)
+        valid = np.isfinite(slope)[..., None]
+        blend = np.where(valid, 0.45 * rgb[..., ::-1] + 0.55 * colour, rgb[..., ::-1]).astype(np.uint8)
+        cv2.imwrite(str(png), blend)
+        written += [npy, png]
+    return written
