@@ -1,5 +1,5 @@
 """Speed of the slope estimators on one 640x480 frame, single-threaded (issue 6: dense incl. CLAHE <= 5 ms,
-sparse <= 10 ms, medians).
+sparse <= 10 ms, medians; wall and thread CPU time).
 
     .venv/bin/python benchmarks/slope_speed.py [--repeat 50] [--out slope_speed.json]
 
@@ -26,14 +26,21 @@ from arcticnav.vision.enhance import clahe, to_gray  # noqa: E402
 from arcticnav.vision.slope import dense_slopes, sparse_slopes  # noqa: E402
 
 
-def _median_ms(fn, repeat: int) -> float:
+def _median_ms(fn, repeat: int) -> dict[str, float]:
+    """Median and minimum wall time and the median CPU time of this thread [ms].
+
+    On a shared machine (load above the core count) the wall time includes waiting for a core; the
+    thread's CPU time does not, and is the better single-threaded figure there.
+    """
     fn()  # warm-up (numba compile / cache load)
-    times = []
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1000.0 * float(np.median(times))
+        cpu.append(time.thread_time() - c0)
+        wall.append(time.perf_counter() - t0)
+    return {"median_ms": 1000.0 * float(np.median(wall)), "min_ms": 1000.0 * float(np.min(wall)),
+            "cpu_median_ms": 1000.0 * float(np.median(cpu))}
 
 
 def main() -> None:
@@ -51,13 +58,14 @@ def main() -> None:
         "frame": "640x480 RGB, textured plane, %.0f %% ground" % (100 * pr.mask.mean()),
         "threads": 1,
         "cpu_count": os.cpu_count(),
-        "load_avg_1min": os.getloadavg()[0],
-        "clahe_ms": _median_ms(lambda: clahe(gray), args.repeat),
-        "dense_ms": _median_ms(lambda: dense_slopes(rgb, pr.mask, **kw), args.repeat),
-        "dense_stride1_ms": _median_ms(lambda: dense_slopes(rgb, pr.mask, stride=1, **kw), max(5, args.repeat // 5)),
-        "sparse_ms": _median_ms(lambda: sparse_slopes(rgb, pr.mask, **kw), args.repeat),
+        "load_avg_1min_before": os.getloadavg()[0],
+        "clahe": _median_ms(lambda: clahe(gray), args.repeat),
+        "dense": _median_ms(lambda: dense_slopes(rgb, pr.mask, **kw), args.repeat),
+        "dense_stride1": _median_ms(lambda: dense_slopes(rgb, pr.mask, stride=1, **kw), max(5, args.repeat // 5)),
+        "sparse": _median_ms(lambda: sparse_slopes(rgb, pr.mask, **kw), args.repeat),
         "targets_ms": {"dense": 5.0, "sparse": 10.0},
     }
+    res["load_avg_1min_after"] = os.getloadavg()[0]
     print(json.dumps(res, indent=1))
     with open(args.out, "w") as f:
         json.dump(res, f, indent=1)

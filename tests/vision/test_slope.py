@@ -144,3 +144,58 @@ def test_bad_input():
     # a textureless image: no orientation, NaN rather than garbage
     d = dense_slopes(img, mask, camera=CAM)
     assert np.all(np.isnan(d.slope_deg))
+
+
+def test_coherence_gate_drops_orientationless_texture(planes):
+    """Isotropic image noise (no foreshortened grain, like untextured ice) has no orientation: gated to
+    NaN, while the textured half keeps its slopes; coherence is still reported under the gate."""
+    pr = planes[12]
+    img = _u8(pr.image).copy()
+    rng = np.random.default_rng(5)
+    noise = np.clip(180 + rng.normal(0, 20, img.shape), 0, 255).astype(np.uint8)
+    img[:, 320:] = noise[:, 320:]
+    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    d = dense_slopes(img, pr.mask, **args)
+    left = pr.mask & (np.arange(640) < 200)[None, :] & (pr.range_m > 1.5) & (pr.range_m < 15)
+    right = pr.mask & (np.arange(640) > 440)[None, :]
+    assert np.isfinite(d.slope_deg[left]).mean() > 0.99
+    assert np.isnan(d.slope_deg[right]).mean() > 0.95
+    assert np.isfinite(d.coherence[right]).all()
+    assert np.nanmedian(d.coherence[right]) < 0.4 < np.nanmedian(d.coherence[left])
+    ungated = dense_slopes(img, pr.mask, min_coherence=0.0, **args)
+    assert np.isfinite(ungated.slope_deg[right]).mean() > 0.95
+
+
+def test_stride_agrees_with_every_pixel(planes):
+    pr = planes[-25]
+    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    a = dense_slopes(_u8(pr.image), pr.mask, stride=4, **args)
+    b = dense_slopes(_u8(pr.image), pr.mask, stride=1, window=(92, 124), **args)
+    ctl = pr.mask & (pr.range_m > 1.5) & (pr.range_m < 15)
+    diff = np.abs(a.slope_deg[ctl] - b.slope_deg[ctl])
+    assert np.nanmedian(diff) < 0.3 and np.nanpercentile(diff, 95) < 1.0
+    assert set(np.unique(a.window_px[pr.mask])) <= {92, 124}
+
+
+def test_variance_model_grows_with_range_and_falls_with_coherence():
+    from arcticnav.vision.slope import DEFAULT_DENSE_VARIANCE as m
+
+    v = m.variance_deg2(np.array([2.0, 10.0, 10.0]), np.array([0.8, 0.8, 0.5]))
+    assert v[0] < v[1] <= v[2] and np.all(v > 0)
+
+
+def test_fit_variance_model_recovers_known_constants():
+    from arcticnav.eval.slope import fit_variance_model
+
+    rng = np.random.default_rng(0)
+    n = 200_000
+    r = rng.uniform(0.5, 40, n).astype(np.float32)
+    c = rng.uniform(0.4, 1.0, n).astype(np.float32)
+    std = (0.8 + 0.05 * r) * (0.8 / c) ** 1.5
+    t = rng.uniform(-10, 10, n).astype(np.float32)
+    e = (t + rng.normal(0, std)).astype(np.float32)
+    fit = fit_variance_model({"truth": t, "dense": e, "coherence": c, "flat_range": r})
+    assert fit["base_deg"] == pytest.approx(0.8, rel=0.15)
+    assert fit["per_m_deg"] == pytest.approx(0.05, rel=0.15)
+    assert fit["coherence_power"] == pytest.approx(1.5, rel=0.15)
+    assert abs(fit["fitted"]["z_std"] - 1.0) < 0.1

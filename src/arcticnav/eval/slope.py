@@ -190,7 +190,8 @@ def render_textured_plane(
 
 DISTANCE_BANDS_M: tuple[tuple[float, float], ...] = ((0.0, 1.5), (1.5, 5.0), (5.0, 15.0), (15.0, np.inf))
 
-METHODS: tuple[str, ...] = ("dense", "dense_noclahe", "dense_uncorrected", "sparse", "sparse_noclahe")
+METHODS: tuple[str, ...] = ("dense", "dense_ungated", "dense_noclahe", "dense_uncorrected", "sparse",
+                             "sparse_noclahe")
 
 
 def estimate(method: str, rgb: NDArray, mask: NDArray, camera: CameraModel,
@@ -201,6 +202,8 @@ def estimate(method: str, rgb: NDArray, mask: NDArray, camera: CameraModel,
     kw = dict(camera=camera, camera_orientation_wxyz=orientation_wxyz)
     if method == "dense":
         return dense_slopes(rgb, mask, **kw).slope_deg
+    if method == "dense_ungated":
+        return dense_slopes(rgb, mask, min_coherence=0.0, **kw).slope_deg
     if method == "dense_noclahe":
         return dense_slopes(rgb, mask, enhance=False, **kw).slope_deg
     if method == "dense_uncorrected":
@@ -241,9 +244,10 @@ def collect(frames: Iterator[StudyFrame], *, methods: tuple[str, ...] = METHODS,
     Returns ``({"truth", "dist", "<method>"...: (N,) float32}, examples)`` where examples hold the first
     ``keep_examples`` frames' image, truth and fields for the figures.
     """
-    cols: dict[str, list] = {k: [] for k in ("truth", "dist", "coherence") + methods}
+    cols: dict[str, list] = {k: [] for k in ("truth", "dist", "flat_range", "coherence", "dense_var")
+                             + methods}
     examples: list[dict] = []
-    from arcticnav.vision.slope import dense_slopes
+    from arcticnav.vision.slope import dense_slopes, flat_ground_range_m, up_in_optical
 
     for k, f in enumerate(frames):
         mask = f.ground_mask
@@ -254,13 +258,15 @@ def collect(frames: Iterator[StudyFrame], *, methods: tuple[str, ...] = METHODS,
         cols["truth"].append(f.slope_deg[sub][keep])
         cols["dist"].append(_ray_distance(f.depth_m, f.camera)[sub][keep])
         fields = {}
+        q = f.camera_pose.orientation_wxyz
+        dense = dense_slopes(f.rgb, mask, camera=f.camera, camera_orientation_wxyz=q)
         for mth in methods:
-            fld = estimate(mth, f.rgb, mask, f.camera, f.camera_pose.orientation_wxyz)
+            fld = dense.slope_deg if mth == "dense" else estimate(mth, f.rgb, mask, f.camera, q)
             fields[mth] = fld
             cols[mth].append(fld[sub][keep])
-        coh = dense_slopes(f.rgb, mask, camera=f.camera,
-                           camera_orientation_wxyz=f.camera_pose.orientation_wxyz).coherence
-        cols["coherence"].append(coh[sub][keep])
+        cols["coherence"].append(dense.coherence[sub][keep])
+        cols["dense_var"].append(dense.variance_deg2[sub][keep])
+        cols["flat_range"].append(flat_ground_range_m(f.camera, up_in_optical(q))[sub][keep])
         if len(examples) < keep_examples:
             examples.append({"rgb": f.rgb, "truth": f.slope_deg, **fields})
     return {k: np.concatenate(v).astype(np.float32) if v else np.zeros(0, np.float32)
@@ -387,6 +393,8 @@ def run_slope_eval(
                         out / f"slope_scatter_{tag}.png")
         if group != "shadows":
             metrics["variance_model"] = _variance_table(samples)
+            if "flat_range" in samples:
+                metrics["variance_fit"] = fit_variance_model(samples)
     if examples:
         _field_figure(examples[:4], out / "slope_fields.png")
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
@@ -407,6 +415,63 @@ def _variance_table(samples: dict[str, NDArray]) -> dict:
             row.append(float(np.std(e[s] - t[s])) if s.sum() > 50 else None)
         table["std_deg"][f"{lo:g}-{hi:g}m"] = row
     return table
+
+
+RANGE_BINS_M: tuple[float, ...] = (0.0, 1.5, 3.0, 5.0, 8.0, 15.0, 30.0, 50.0)
+COHERENCE_BINS: tuple[float, ...] = (0.4, 0.6, 0.7, 0.8, 0.85, 0.9, 1.0)
+
+
+def fit_variance_model(samples: dict[str, NDArray], *, ref_coherence: float = 0.8,
+                       min_count: int = 200) -> dict:
+    """Fit :class:`SlopeVarianceModel` to the dense study errors binned by flat-ground range and coherence.
+
+    Per bin (``RANGE_BINS_M`` x ``COHERENCE_BINS``, the estimator's own range and coherence, gated
+    pixels) the error std; the model ``std = (base + per_m r) (ref / c) ** power`` is fitted to the log
+    std by least squares weighted by the square root of the bin counts. Returns the fitted constants,
+    the table (measured and predicted std per bin) and the z-score spread (error / predicted std) of the
+    fitted and of the current default model.
+    """
+    from scipy.optimize import least_squares
+
+    from arcticnav.vision.slope import DEFAULT_DENSE_VARIANCE, SlopeVarianceModel
+
+    t, e, c = samples["truth"], samples["dense"], samples["coherence"]
+    r = np.minimum(np.nan_to_num(samples["flat_range"], nan=50.0), 50.0)
+    ok = np.isfinite(e) & np.isfinite(c) & np.isfinite(t)
+    err = (e - t)[ok]
+    r, c = r[ok], c[ok]
+    rows = []
+    for i in range(len(RANGE_BINS_M) - 1):
+        for k in range(len(COHERENCE_BINS) - 1):
+            s = (r >= RANGE_BINS_M[i]) & (r < RANGE_BINS_M[i + 1] + (i == len(RANGE_BINS_M) - 2)) \
+                & (c >= COHERENCE_BINS[k]) & (c < COHERENCE_BINS[k + 1] + (k == len(COHERENCE_BINS) - 2))
+            if s.sum() >= min_count:
+                rows.append((float(np.median(r[s])), float(np.median(c[s])), float(np.std(err[s])),
+                             int(s.sum()), RANGE_BINS_M[i], COHERENCE_BINS[k]))
+    if len(rows) < 4:
+        return {"n_bins": len(rows)}
+    rr, cc, sd, nn = (np.array([row[k] for row in rows]) for k in range(4))
+
+    def model(p: NDArray) -> NDArray:
+        return (p[0] + p[1] * rr) * (ref_coherence / cc) ** p[2]
+
+    fit = least_squares(lambda p: np.sqrt(nn) * (np.log(model(p)) - np.log(sd)), x0=[1.0, 0.05, 1.0],
+                        bounds=([0.05, 0.0, 0.0], [20.0, 2.0, 6.0]))
+    fitted = SlopeVarianceModel(base_deg=float(fit.x[0]), per_m_deg=float(fit.x[1]),
+                                ref_coherence=ref_coherence, coherence_power=float(fit.x[2]))
+
+    def z_spread(mdl: SlopeVarianceModel) -> dict[str, float]:
+        z = err / np.sqrt(mdl.variance_deg2(r, c))
+        return {"z_std": float(np.std(z)), "frac_abs_z_below_1": float(np.mean(np.abs(z) < 1)),
+                "frac_abs_z_below_2": float(np.mean(np.abs(z) < 2))}
+
+    pred = model(fit.x)
+    return {"base_deg": fitted.base_deg, "per_m_deg": fitted.per_m_deg, "ref_coherence": ref_coherence,
+            "coherence_power": fitted.coherence_power,
+            "bins": [{"range_lo_m": row[4], "coherence_lo": row[5], "median_range_m": row[0],
+                      "median_coherence": row[1], "std_deg": row[2], "n": row[3],
+                      "model_std_deg": float(p)} for row, p in zip(rows, pred)],
+            "fitted": z_spread(fitted), "default": z_spread(DEFAULT_DENSE_VARIANCE)}
 
 
 def run_slope_cli(

@@ -291,12 +291,15 @@ class SlopeVarianceModel:
     ``std = base_deg + per_m_deg * range_m``, divided by ``max(coherence, min_coherence) /
     ref_coherence`` to the power ``coherence_power``; fitted in the accuracy study
     (``arcticnav eval slope``, docs/slope.md). Range is the flat-ground range when no depth is known.
+    The defaults are the dense estimator's fit (:func:`arcticnav.eval.slope.fit_variance_model`, 100
+    frames x 3 sites x overcast/flat_light, gated pixels): z-score std 1.04, 95 % of errors within 2
+    predicted std.
     """
 
-    base_deg: float = 1.5
-    per_m_deg: float = 0.1
-    ref_coherence: float = 0.3
-    coherence_power: float = 0.5
+    base_deg: float = 1.36
+    per_m_deg: float = 0.026
+    ref_coherence: float = 0.8
+    coherence_power: float = 0.64
     min_coherence: float = 0.02
     far_range_m: float = 50.0
 
@@ -311,6 +314,7 @@ class SlopeVarianceModel:
 
 
 DEFAULT_DENSE_VARIANCE = SlopeVarianceModel()
+DEFAULT_MIN_COHERENCE = 0.4  #: dense confidence gate (docs/slope.md)
 DEFAULT_SPARSE_VARIANCE = SlopeVarianceModel(base_deg=2.0, per_m_deg=0.15, ref_coherence=1.0,
                                              coherence_power=0.0)
 
@@ -394,6 +398,105 @@ def _windows_by_range(
     return np.minimum(idx, len(windows) - 1)
 
 
+@numba.njit(cache=True)
+def _cell_sums(  # pragma: no cover - compiled
+    g: NDArray, inner: NDArray, m: NDArray, s: int, r0: int, hc: int, wc: int
+) -> tuple[NDArray, NDArray]:
+    """Scharr gradient products of the enhanced image ``g`` (uint8) summed over ``s`` x ``s`` cells.
+
+    Only pixels where ``inner`` (the eroded ground mask) is set vote. Rows from ``r0`` (a multiple of
+    ``s``). Returns ``(sums (hc, wc, 3) float64 [Jxx, Jxy, Jyy], ground pixel count per cell)``; image
+    borders are replicated.
+    """
+    h, w = g.shape
+    sums = np.zeros((hc, wc, 3))
+    count = np.zeros((hc, wc), np.int32)
+    for i in range(r0, h):
+        ci = (i - r0) // s
+        if ci >= hc:
+            break
+        im = i - 1 if i > 0 else 0
+        ip = i + 1 if i < h - 1 else h - 1
+        for j in range(w):
+            if m[i, j]:
+                count[ci, j // s] += 1
+            if not inner[i, j]:
+                continue
+            jm = j - 1 if j > 0 else 0
+            jp = j + 1 if j < w - 1 else w - 1
+            a00 = np.float64(g[im, jm])
+            a01 = np.float64(g[im, j])
+            a02 = np.float64(g[im, jp])
+            a10 = np.float64(g[i, jm])
+            a12 = np.float64(g[i, jp])
+            a20 = np.float64(g[ip, jm])
+            a21 = np.float64(g[ip, j])
+            a22 = np.float64(g[ip, jp])
+            gx = 3.0 * (a02 - a00 + a22 - a20) + 10.0 * (a12 - a10)  # Scharr 3x3
+            gy = 3.0 * (a20 - a00 + a22 - a02) + 10.0 * (a21 - a01)
+            cj = j // s
+            sums[ci, cj, 0] += gx * gx
+            sums[ci, cj, 1] += gx * gy
+            sums[ci, cj, 2] += gy * gy
+    return sums, count
+
+
+@numba.njit(cache=True)
+def _upsample(  # pragma: no cover - compiled
+    m: NDArray, slope_c: NDArray, coh_c: NDArray, var_c: NDArray, win_c: NDArray, s: int, r0: int,
+    slope: NDArray, coh: NDArray, var: NDArray, win: NDArray,
+) -> None:
+    """Bilinear, NaN-aware up-sampling of the coarse fields (cell centres at ``r0 + k s + (s-1)/2``)
+    to the masked full-resolution pixels; the window side is taken from the pixel's own cell."""
+    h, w = m.shape
+    hc, wc = slope_c.shape
+    # premultiplied planes: [slope w, var w, w, coh wc, wc] with w = finite slope, wc = finite coherence
+    pl = np.zeros((hc, wc, 5), np.float32)
+    for i in range(hc):
+        for j in range(wc):
+            if np.isfinite(slope_c[i, j]):
+                pl[i, j, 0] = slope_c[i, j]
+                pl[i, j, 1] = var_c[i, j]
+                pl[i, j, 2] = 1.0
+            if np.isfinite(coh_c[i, j]):
+                pl[i, j, 3] = coh_c[i, j]
+                pl[i, j, 4] = 1.0
+    ja = np.empty(w, np.int64)
+    jb = np.empty(w, np.int64)
+    bw = np.empty(w, np.float32)
+    for j in range(w):
+        fj = (j + 0.5) / s - 0.5
+        j0 = int(np.floor(fj))
+        bw[j] = fj - j0
+        ja[j] = min(max(j0, 0), wc - 1)
+        jb[j] = min(max(j0 + 1, 0), wc - 1)
+    rb = np.empty((wc, 5), np.float32)  # the coarse planes interpolated to the current row
+    for i in range(r0, h):
+        fi = (i - r0 + 0.5) / s - 0.5
+        i0 = int(np.floor(fi))
+        a = np.float32(fi - i0)
+        ia = min(max(i0, 0), hc - 1)
+        ib = min(max(i0 + 1, 0), hc - 1)
+        own_i = min((i - r0) // s, hc - 1)
+        for jc in range(wc):
+            for ch in range(5):
+                rb[jc, ch] = (1 - a) * pl[ia, jc, ch] + a * pl[ib, jc, ch]
+        for j in range(w):
+            if not m[i, j]:
+                continue
+            b = bw[j]
+            j1 = ja[j]
+            j2 = jb[j]
+            ws = (1 - b) * rb[j1, 2] + b * rb[j2, 2]
+            if ws > 1e-3:
+                slope[i, j] = ((1 - b) * rb[j1, 0] + b * rb[j2, 0]) / ws
+                var[i, j] = ((1 - b) * rb[j1, 1] + b * rb[j2, 1]) / ws
+            wcoh = (1 - b) * rb[j1, 4] + b * rb[j2, 4]
+            if wcoh > 1e-3:
+                coh[i, j] = ((1 - b) * rb[j1, 3] + b * rb[j2, 3]) / wcoh
+            win[i, j] = win_c[own_i, min(j // s, wc - 1)]
+
+
 def dense_slopes(
     image: NDArray,
     mask: NDArray | None = None,
@@ -407,7 +510,7 @@ def dense_slopes(
     clip_limit: float = 2.0,
     tiles: tuple[int, int] = (8, 8),
     correct: bool = True,
-    min_coherence: float = 0.0,
+    min_coherence: float = DEFAULT_MIN_COHERENCE,
     stride: int = 4,
     variance_model: SlopeVarianceModel = DEFAULT_DENSE_VARIANCE,
 ) -> DenseSlopes:
@@ -421,16 +524,21 @@ def dense_slopes(
     camera_orientation_wxyz : (4,) orientation of the optical frame relative to gravity (any z-up frame;
         e.g. the world ENU camera pose or :func:`camera_orientation_from_roll_pitch`); None: level.
     window : side [px] of the square averaging window of eqs 23-24, or several sides chosen per pixel by
-        the flat-ground range (growing with range; see ``range_edges_m``). Odd.
+        the flat-ground range (growing with range; see ``range_edges_m``). Rounded to an odd number of
+        ``stride`` cells (91 -> 92 px, 121 -> 124 px at stride 4; ``window_px`` reports the side used).
     range_edges_m : ``len(window) - 1`` range edges [m] between consecutive windows.
     camera_height_m : camera height above the ground for the flat-ground range [m].
     enhance : apply CLAHE first (thesis 3.2.1).
     clip_limit, tiles : CLAHE settings.
     correct : apply the per-pixel perspective correction (module docstring); False gives the thesis's
         direct reading of the orientation (valid near a level camera's centre column only).
-    min_coherence : pixels with lower coherence get NaN.
-    stride : eq 25 and the correction are evaluated every ``stride`` pixels and bilinearly
-        up-sampled (the window sums vary on the window's scale, tens of pixels); 1 = every pixel.
+    min_coherence : the confidence gate: where the window's coherence is below this, the texture
+        carries no usable orientation (untextured ice or water, mixed orientations at a surface
+        outline) and the slope is NaN (coherence is still returned). 0 disables the gate. The default
+        is chosen in the accuracy study (docs/slope.md).
+    stride : the structure tensor is summed over ``stride`` x ``stride`` cells, the window sums, eq 25
+        and the correction are evaluated once per cell and bilinearly up-sampled (the window sums vary
+        on the window's scale, tens of pixels); 1 = every pixel.
     variance_model : maps range and coherence to an error variance.
 
     Returns
@@ -454,84 +562,57 @@ def dense_slopes(
         raise ValueError(f"range_edges_m needs {len(windows) - 1} edges for windows {windows}")
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
+    if len(windows) > 1 and camera is None:
+        raise ValueError("range-dependent windows need camera=; pass a single window otherwise")
     nan = np.full(shape, np.nan, dtype=np.float32)
-    if not m.any():
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
         return DenseSlopes(nan, nan.copy(), nan.copy(), np.zeros(shape, np.int16))
     up = up_in_optical(camera_orientation_wxyz)
-    # Preprocessing (3.2.1): CLAHE, then Scharr gradients.
+    s = int(stride)
+    # Preprocessing (3.2.1): CLAHE; Scharr gradients inside the ground only (eroded by 2 px, so the
+    # horizon edge does not vote), their products summed per stride x stride cell (eqs 23-24).
     g = _clahe(gray, clip_limit=clip_limit, tiles=tiles) if enhance else gray
-    gf = g.astype(np.float32)
-    gx = cv2.Scharr(gf, cv2.CV_32F, 1, 0)
-    gy = cv2.Scharr(gf, cv2.CV_32F, 0, 1)
-    # Gradient products inside the ground only (eroded by 2 px, so the horizon edge does not vote).
-    inner = cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32)
-    np.multiply(gx, inner, out=gx)
-    np.multiply(gy, inner, out=gy)
-    prods = (gx * gx, gx * gy, gy * gy)
-    # Eqs 23-24: window sums, evaluated every ``stride`` pixels (the sums vary on the window's scale);
-    # coarse pixel k sits at full-resolution pixel k * stride + o (o = (stride - 1) // 2, the centre of
-    # its up-sampling cell up to half a pixel).
-    o = (stride - 1) // 2
-    ci = np.arange(o, shape[0], stride)
-    cj = np.arange(o, shape[1], stride)
+    m = np.ascontiguousarray(m)
+    inner = cv2.erode(m.view(np.uint8), np.ones((5, 5), np.uint8))
+    r0 = (int(rows[0]) // s) * s  # cells above the ground hold no votes
+    hc, wc = -(-(shape[0] - r0) // s), -(-shape[1] // s)
+    sums, count = _cell_sums(g, inner, m, s, r0, hc, wc)
+    # Coarse pixel k sits at the centre of its cell, full-resolution r0 + k s + (s - 1) / 2.
+    off = 0.5 * (s - 1)
     if camera is not None:
-        cam_c = CameraModel(cj.size, ci.size, camera.fx_px / stride, camera.fy_px / stride,
-                            (camera.cx_px - o) / stride, (camera.cy_px - o) / stride)
-        rng_c = flat_ground_range_m(cam_c, up, camera_height_m=camera_height_m)
+        fx, fy = camera.fx_px / s, camera.fy_px / s
+        cx, cy = (camera.cx_px - off) / s, (camera.cy_px - r0 - off) / s
+        rng_c = flat_ground_range_m(CameraModel(wc, hc, fx, fy, cx, cy), up, camera_height_m=camera_height_m)
     else:
-        rng_c = np.full((ci.size, cj.size), 5.0, np.float32)
-    if len(windows) == 1:
-        sel_c = np.zeros(rng_c.shape, np.intp)
-    else:
-        if camera is None:
-            raise ValueError("range-dependent windows need camera=; pass a single window otherwise")
-        sel_c = _windows_by_range(windows, range_edges_m, rng_c)
-    j = [np.zeros((ci.size, cj.size), np.float32) for _ in range(3)]
-    for k, w in enumerate(windows):
-        pick = sel_c == k
-        if pick.any():
-            for c in range(3):
-                box = cv2.boxFilter(prods[c], -1, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
-                bc = box[o::stride, o::stride]
-                j[c] = np.ascontiguousarray(bc) if len(windows) == 1 else np.where(pick, bc, j[c])
-    near = cv2.dilate(m.astype(np.uint8), np.ones((2 * stride + 1, 2 * stride + 1), np.uint8))[o::stride, o::stride]
-    slope_c = np.full(rng_c.shape, np.nan, np.float32)
-    coh_c = np.full(rng_c.shape, np.nan, np.float32)
-    if camera is None:
         fx = fy = 1.0
         cx = cy = 0.0
-    else:
-        fx, fy = camera.fx_px / stride, camera.fy_px / stride
-        cx, cy = (camera.cx_px - o) / stride, (camera.cy_px - o) / stride
-    # Eq 25 and the perspective correction per evaluated pixel.
-    _dense_kernel(j[0], j[1], j[2], near.astype(np.bool_), fx, fy, cx, cy,
+        rng_c = np.full((hc, wc), 5.0, np.float32)
+    # Eqs 23-24: window sums over an odd number of cells per window size, chosen by range.
+    cells = [max(1, int(round(w / s))) | 1 for w in windows]
+    sel_c = np.zeros((hc, wc), np.intp) if len(windows) == 1 else _windows_by_range(windows, range_edges_m, rng_c)
+    j = None
+    for k, nw in enumerate(cells):
+        pick = sel_c == k
+        if not pick.any():
+            continue
+        box = cv2.boxFilter(sums, -1, (nw, nw), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        j = box if j is None else np.where(pick[..., None], box, j)
+    evaluate = cv2.dilate((count > 0).view(np.uint8), np.ones((3, 3), np.uint8)).view(np.bool_)
+    slope_c = np.full((hc, wc), np.nan, np.float32)
+    coh_c = np.full((hc, wc), np.nan, np.float32)
+    # Eq 25, the perspective correction and the coherence gate per cell.
+    _dense_kernel(np.ascontiguousarray(j[..., 0]), np.ascontiguousarray(j[..., 1]),
+                  np.ascontiguousarray(j[..., 2]), evaluate, fx, fy, cx, cy,
                   up[0], up[1], up[2], correct, slope_c, coh_c)
     if min_coherence > 0:
         slope_c[~(coh_c >= min_coherence)] = np.nan
     var_c = variance_model.variance_deg2(rng_c, coh_c)
-    win_c = np.asarray(windows, np.float32)[sel_c]
-    if stride == 1:
-        slope, coherence, var, win = slope_c, coh_c, var_c, win_c
-    else:
-        # Bilinear up-sampling with NaN-aware weights.
-        ok = np.isfinite(slope_c)
-        okf = ok.astype(np.float32)
-        st1 = cv2.merge([np.where(ok, slope_c, 0).astype(np.float32), np.where(ok, coh_c, 0).astype(np.float32),
-                         okf])
-        st2 = cv2.merge([np.where(ok, var_c, 0).astype(np.float32), win_c.astype(np.float32), okf])
-        size = (shape[1], shape[0])
-        full1 = cv2.resize(st1, size, interpolation=cv2.INTER_LINEAR)
-        full2 = cv2.resize(st2, size, interpolation=cv2.INTER_LINEAR)
-        wgt = full1[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = np.where(wgt > 1e-3, 1.0 / wgt, np.nan).astype(np.float32)
-        slope, coherence, var = full1[..., 0] * inv, full1[..., 1] * inv, full2[..., 0] * inv
-        win = full2[..., 1]
-    off = ~m
-    slope[off] = np.nan
-    coherence = np.where(m, coherence, np.nan).astype(np.float32)
-    var = np.where(np.isfinite(slope), var, np.nan).astype(np.float32)
-    return DenseSlopes(slope.astype(np.float32, copy=False), coherence, var, np.rint(win).astype(np.int16))
+    win_c = (np.asarray(cells, np.int16) * s)[sel_c]
+    slope, coherence, var = nan, nan.copy(), nan.copy()
+    win = np.zeros(shape, np.int16)
+    _upsample(m, slope_c, coh_c, var_c, win_c, s, r0, slope, coherence, var, win)
+    return DenseSlopes(slope, coherence, var, win)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -542,16 +623,25 @@ def dense_slopes(
 
 @numba.njit(cache=True)
 def _block_hough(  # pragma: no cover - compiled
-    edges: NDArray, mask: NDArray, block: int, min_fill: float, n_theta: int, mode: int
+    edges: NDArray, mask: NDArray, block: int, min_fill: float, n_theta: int, mode: int, linear: bool
 ) -> tuple[NDArray, NDArray, NDArray, NDArray]:
-    """Per-block Hough transform of edge pixels inside each block's inscribed disc (eqs 21-22)."""
+    """Per-block Hough transform of edge pixels inside each block's inscribed disc (eqs 21-22).
+
+    ``linear``: each vote is split between the two nearest rho bins by its fractional rho (otherwise
+    it goes to the nearest bin). Nearest-bin voting favours the pixel grid's axes and diagonals, where
+    whole rows of edge pixels fall into one bin, in the energy score."""
     h, w = edges.shape
     nbi, nbj = h // block, w // block
     rad = (block - 1) / 2.0
     n_rho = 2 * int(np.ceil(rad)) + 3
     off = n_rho // 2
-    cos_t = np.cos(np.arange(n_theta) * np.pi / n_theta)
-    sin_t = np.sin(np.arange(n_theta) * np.pi / n_theta)
+    # rho in fixed point: doubled offsets from the (half-integer) disc centre times cos/sin * 2^10,
+    # so rho + 1/2 rounded down is one integer multiply-add and a shift per vote
+    cos_t = np.empty(n_theta, np.int64)
+    sin_t = np.empty(n_theta, np.int64)
+    for t in range(n_theta):
+        cos_t[t] = int(np.round(np.cos(t * np.pi / n_theta) * 1024.0))
+        sin_t[t] = int(np.round(np.sin(t * np.pi / n_theta) * 1024.0))
     us = np.empty(nbi * nbj)
     vs = np.empty(nbi * nbj)
     phis = np.empty(nbi * nbj)
@@ -574,14 +664,24 @@ def _block_hough(  # pragma: no cover - compiled
             n_edge = 0
             for i in range(block):
                 dy = i - rad
+                ddy = 2 * i - (block - 1)
                 for j in range(block):
                     dx = j - rad
                     if dx * dx + dy * dy > r2 or edges[i0 + i, j0 + j] == 0:
                         continue
                     n_edge += 1
-                    for t in range(n_theta):
-                        r = int(np.floor(dx * cos_t[t] + dy * sin_t[t] + 0.5)) + off
-                        acc[t, r] += 1
+                    ddx = 2 * j - (block - 1)
+                    if linear:
+                        for t in range(n_theta):
+                            rf = ddx * cos_t[t] + ddy * sin_t[t]  # rho * 2048
+                            r = (rf >> 11) + off
+                            fr = rf & 2047
+                            acc[t, r] += 2048 - fr
+                            acc[t, r + 1] += fr
+                    else:
+                        for t in range(n_theta):
+                            r = ((ddx * cos_t[t] + ddy * sin_t[t] + 1024) >> 11) + off
+                            acc[t, r] += 2048
             us[nb] = j0 + rad
             vs[nb] = i0 + rad
             if n_edge < 3:
@@ -596,10 +696,10 @@ def _block_hough(  # pragma: no cover - compiled
                 mx = 0
                 for r in range(n_rho):
                     a = acc[t, r]
-                    sc += a * a
+                    sc += np.float64(a) * np.float64(a)
                     if a > mx:
                         mx = a
-                score[t] = sc if mode == 1 else mx
+                score[t] = mx if mode == 0 else sc
                 if score[t] > best_v:
                     best_v = score[t]
                     best_t = t
@@ -610,7 +710,7 @@ def _block_hough(  # pragma: no cover - compiled
             den = sm - 2.0 * score[best_t] + sp
             frac = 0.5 * (sm - sp) / den if den < 0 else 0.0
             phis[nb] = (best_t + frac) * np.pi / n_theta
-            votes[nb] = vmax
+            votes[nb] = (vmax + 1024) // 2048
             nb += 1
     return us[:nb], vs[:nb], phis[:nb], votes[:nb]
 
@@ -653,6 +753,7 @@ def sparse_slopes(
     canny_high: float = 150.0,
     theta_step_deg: float = 2.0,
     peak: str = "energy",
+    linear_votes: bool = False,
     camera_height_m: float = 0.4,
     correct: bool = True,
     variance_model: SlopeVarianceModel = DEFAULT_SPARSE_VARIANCE,
@@ -678,6 +779,10 @@ def sparse_slopes(
     canny_low, canny_high : Canny hysteresis thresholds.
     theta_step_deg : Hough angle resolution [deg] (rho resolution 1 px).
     peak : "energy" or "max" (see above).
+    linear_votes : split each vote between the two nearest rho bins (otherwise the nearest bin). With
+        nearest-bin votes the energy favours the pixel grid's axes and diagonals (at a 1 deg theta step
+        the study frames' error std rose to 30 deg; at the default 2 deg, which misses 45 deg, it does
+        not matter, and on the simulator frames neither is better: docs/slope.md).
 
     Returns
     -------
@@ -692,7 +797,12 @@ def sparse_slopes(
         raise ValueError(f"block must be >= 8 px, got {block}")
     up = up_in_optical(camera_orientation_wxyz)
     g = _clahe(gray, clip_limit=clip_limit, tiles=tiles) if enhance else gray
-    edges = cv2.Canny(g, canny_low, canny_high)
+    # Canny on the rows from just above the ground down (the rest is masked out anyway)
+    rows = np.flatnonzero(m.any(axis=1))
+    edges = np.zeros(shape, np.uint8)
+    if rows.size:
+        r0 = max(int(rows[0]) - 4, 0)
+        edges[r0:] = cv2.Canny(np.ascontiguousarray(g[r0:]), canny_low, canny_high)
     inner = cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8))
     edges = cv2.bitwise_and(edges, edges, mask=inner)
     rad = (block - 1) / 2.0
@@ -700,7 +810,7 @@ def sparse_slopes(
     mode = {"max": 0, "energy": 1}.get(peak)
     if mode is None:
         raise ValueError(f"peak must be 'max' or 'energy', got {peak!r}")
-    u, v, phi, votes = _block_hough(edges, m, int(block), float(min_fill), n_theta, mode)
+    u, v, phi, votes = _block_hough(edges, m, int(block), float(min_fill), n_theta, mode, bool(linear_votes))
     if correct:
         slope = slope_from_orientation(phi, u, v, camera=camera, up_optical=up) if u.size else u.copy()
     else:
@@ -712,8 +822,10 @@ def sparse_slopes(
         sub = field[i0 : i0 + block, j0 : j0 + block]
         sub[m[i0 : i0 + block, j0 : j0 + block]] = slope[k]
     if camera is not None and u.size:
-        rng_img = flat_ground_range_m(camera, up, camera_height_m=camera_height_m)
-        rng = rng_img[v.astype(int), u.astype(int)]
+        x, y = (u - camera.cx_px) / camera.fx_px, (v - camera.cy_px) / camera.fy_px
+        ray_up = x * up[0] + y * up[1] + up[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rng = np.where(ray_up < 0, camera_height_m * np.sqrt(x * x + y * y + 1.0) / -ray_up, np.nan)
     else:
         rng = np.full(u.shape, 5.0)
     var = variance_model.variance_deg2(rng, np.ones_like(u)).astype(np.float64)
