@@ -159,3 +159,61 @@ def test_rendered_whiteout_frame():
     image, truth, camera, pose = render_site_frames("plateau", "whiteout", seed=11, n_frames=1)[0]
     res = extract_horizon(image, camera=camera, pose=pose)
     assert 100 * np.mean(res.mask != truth) <= 2.5
+
+
+def test_refine_rows_snaps_a_coarse_line_to_the_edge():
+    from arcticnav.vision.horizon import refine_rows
+
+    truth = np.ceil(CASES["broken"])
+    img = two_tone(truth)
+    coarse = truth + np.where(COLS < 320, 4.0, -5.0)  # off by several pixels, both ways
+    refined = refine_rows(img, coarse, radius_px=7)
+    assert np.median(np.abs(refined - truth)) <= 0.5
+    assert np.mean(np.abs(refined - truth)) <= 1.0
+
+
+def test_refine_rows_keeps_the_line_without_an_edge():
+    from arcticnav.vision.horizon import refine_rows
+
+    rng = np.random.default_rng(5)
+    img = np.clip(200 + rng.normal(0, 1.0, (H, W)), 0, 255).astype(np.uint8)
+    coarse = np.full(W, 240.0)
+    refined = refine_rows(img, coarse, radius_px=7)
+    assert refined.shape == (W,) and np.all(np.abs(refined - coarse) <= 7)
+
+
+def test_full_resolution_refinement_beats_the_work_copy():
+    rows = np.ceil(CASES["tilted"])
+    img = two_tone(rows)
+    coarse = extract_horizon(img, refine_px=0)
+    fine = extract_horizon(img)
+    assert np.mean(np.abs(fine.rows - rows)) <= np.mean(np.abs(coarse.rows - rows))
+    assert np.mean(np.abs(fine.rows - rows)) <= 1.0
+
+
+def test_dist_weight_tail_hand_computed():
+    img = np.full((40, 40), 200, np.uint8)
+    img[20:] = 100
+    stats = seed_statistics(img, seed_region_mask(40, 40))
+    segs = np.array([[5.0, 19.0, 35.0, 19.0], [10.0, 4.0, 30.0, 4.0]])
+    pred = np.full(40, 20.0)  # line at 19.5
+    w = candidate_weights(img, segs, seed_stats=stats, predicted_rows=pred, sigma_dist_px=2.0, band_px=3,
+                          alpha=0.01, dist_tail=0.2, sigma_tail_px=10.0)
+    near = np.exp(-0.5 * (0.5 / 2.0) ** 2)
+    far = max(np.exp(-0.5 * (15.5 / 2.0) ** 2), 0.2 * np.exp(-0.5 * (15.5 / 10.0) ** 2))
+    np.testing.assert_allclose(w["dist"], [near, far])
+
+
+def test_pose_prediction_prefers_the_faint_ground_edge_over_a_ridge():
+    # A faint ground edge at the predicted horizon, a strong dark ridge 30 px above it.
+    cam = CameraModel.from_fovy(W, H, 45.0)
+    pose = _camera_pose(10.0)
+    pred = predicted_horizon_rows(cam, pose)
+    edge = int(round(pred[0]))
+    rng = np.random.default_rng(2)
+    img = np.full((H, W), 228.0)
+    img[edge:] = 214.0  # ground, faint step to the fog above it
+    img[edge - 60:edge - 30] = 120.0  # rock band of a distant ridge
+    img = np.clip(img + rng.normal(0, 2.0, img.shape), 0, 255).astype(np.uint8)
+    res = extract_horizon(img, camera=cam, pose=pose)
+    assert np.median(np.abs(res.rows - edge)) <= 2.0

@@ -21,7 +21,8 @@ does:
 sky, so the result is the skyline (everything that is not sky is "below the horizon").
 
 Choices the thesis leaves open (documented in docs/roi.md): the work is done on a copy scaled to at
-most ``work_width_px`` columns (the horizon is a large structure, and this keeps HL near 1-2 ms);
+most ``work_width_px`` columns (240 in ground mode, 160 in sky mode: the horizon is a large structure)
+and the chosen horizon is then refined at full resolution (:func:`refine_rows`);
 the normalisation constant ``alpha`` of eqs 12-13 is ``1 / (sqrt(3) * (p99 - p1))`` of the image
 intensity, so the colour weights adapt to the contrast of the frame (white-out included) instead of to
 the full 0-255 range; the Gaussian kernel of eq 16 is unnormalised (peak 1).
@@ -34,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import cv2
+import numba
 import numpy as np
 from numpy.typing import NDArray
 
@@ -48,6 +50,7 @@ __all__ = [
     "extract_horizon",
     "mask_from_rows",
     "predicted_horizon_rows",
+    "refine_rows",
     "rows_from_mask",
     "seed_region_mask",
     "seed_statistics",
@@ -146,8 +149,8 @@ def predicted_horizon_rows(
 def mask_from_rows(rows: NDArray[np.float64], height_px: int) -> NDArray[np.bool_]:
     """(H, W) bool mask, True at and below ``rows`` (first ground row per column, rounded)."""
     rows = np.asarray(rows, dtype=np.float64)
-    start = np.clip(np.ceil(rows - 0.5), 0, height_px).astype(np.int64)
-    return np.arange(height_px)[:, None] >= start[None, :]
+    start = np.clip(np.ceil(rows - 0.5), 0, height_px).astype(np.int32)
+    return np.arange(height_px, dtype=np.int32)[:, None] >= start[None, :]
 
 
 def rows_from_mask(mask: NDArray[np.bool_]) -> NDArray[np.float64]:
@@ -254,6 +257,8 @@ def candidate_weights(
     sigma_dist_px: float,
     band_px: int,
     alpha: float,
+    dist_tail: float = 0.0,
+    sigma_tail_px: float | None = None,
 ) -> dict[str, NDArray[np.float64]]:
     """The five HL weights of each candidate segment (thesis eqs 11-16) and their product.
 
@@ -299,9 +304,9 @@ def candidate_weights(
     w_above = np.clip(alpha * np.linalg.norm(q_u - q_s, axis=1), 0.0, 1.0)
 
     # eqs 14-15: share of seed-coloured pixels between the segment and the bottom of the image.
-    a = ((gray > seed_stats["q1"]) & (gray < seed_stats["q3"])).astype(np.uint8)
-    above_count = cv2.integral(a)  # (H+1, W+1): above_count[y, x+1] - above_count[y, x] = sum of A[:y, x]
-    column_a = np.diff(above_count[:, 1:], axis=1, prepend=0)  # (H+1, W): sum of A over rows < y
+    a = (gray > seed_stats["q1"]) & (gray < seed_stats["q3"])
+    column_a = np.zeros((h + 1, w), np.int32)  # column_a[y, x] = sum of A over rows < y
+    np.cumsum(a, axis=0, dtype=np.int32, out=column_a[1:])
     yi = np.clip(np.ceil(ys).astype(np.int64), 0, h - 1)
     below_count = column_a[h][xi] - column_a[yi, xi]  # sum of A over rows >= y
     count = below_count.sum(axis=1)
@@ -311,6 +316,9 @@ def candidate_weights(
     # eq 16: Gaussian kernel on the distance to the predicted horizon (first ground row - 0.5 = line).
     y_est = predicted_rows[xi] - 0.5
     w_dist = np.exp(-0.5 * ((y_est - ys) / sigma_dist_px) ** 2).mean(axis=1)
+    if dist_tail > 0.0 and sigma_tail_px:
+        tail = np.exp(-0.5 * ((y_est - ys) / sigma_tail_px) ** 2).mean(axis=1)
+        w_dist = np.maximum(w_dist, dist_tail * tail)
 
     product = w_len * w_below * w_above * w_column * w_dist
     return {"len": w_len, "below": w_below, "above": w_above, "column": w_column, "dist": w_dist,
@@ -391,6 +399,83 @@ def _rows_from_pieces(pieces: list[tuple[float, float, float, float, bool]], wid
     return np.interp(np.arange(width, dtype=np.float64), xs[order], ys[order])
 
 
+
+# --------------------------------------------------------------------------------------------------
+# full-resolution refinement
+
+
+@numba.njit(cache=True)
+def _dp_path(score: NDArray[np.float32], max_step: int, step_cost: float) -> NDArray[np.int64]:
+    """Best path through (B, W) ``score`` (one band offset per column, higher is better) whose offset
+    changes by at most ``max_step`` between neighbouring columns, paying ``step_cost`` per unit of change
+    (Viterbi / dynamic programming, O(B W max_step))."""
+    nb, nw = score.shape
+    acc = np.empty((nb, nw), np.float32)
+    back = np.zeros((nb, nw), np.int32)
+    for b in range(nb):
+        acc[b, 0] = score[b, 0]
+    for x in range(1, nw):
+        for b in range(nb):
+            best = -1e30
+            arg = b
+            for d in range(-max_step, max_step + 1):
+                k = b + d
+                if 0 <= k < nb:
+                    v = acc[k, x - 1] - step_cost * abs(d)
+                    if v > best:
+                        best = v
+                        arg = k
+            acc[b, x] = best + score[b, x]
+            back[b, x] = arg
+    path = np.empty(nw, np.int64)
+    best = -1e30
+    for b in range(nb):
+        if acc[b, nw - 1] > best:
+            best = acc[b, nw - 1]
+            path[nw - 1] = b
+    for x in range(nw - 1, 0, -1):
+        path[x - 1] = back[path[x], x]
+    return path
+
+
+def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px: int, max_step: int = 2,
+                step_cost: float = 0.15, offset_cost: float = 0.3, smooth_px: float = 2.0
+                ) -> NDArray[np.float64]:
+    """Snap a coarse horizon to the strongest vertical step edge in a band around it, at full resolution.
+
+    Per column ``x`` and offset ``o`` in ``[-radius_px, radius_px]`` the step response at the boundary
+    above row ``y = round(rows[x]) + o`` is ``d = mean(I[y], I[y+1]) - mean(I[y-2], I[y-1])`` (after
+    smoothing the band along the line with a Gaussian of ``smooth_px``). Its polarity is taken locally
+    (the sign of the band's summed response over a window of about 1/16 of the width), so sky-over-ground
+    and ground-over-sky both work and the polarity may flip along the horizon. The score is the response
+    of that polarity, normalised by its 95th percentile and clipped to [0, 1], minus ``offset_cost`` x
+    ``|o| / radius_px`` (a weak pull to the coarse line where there is no edge, as in white-out); a
+    dynamic programme then finds the best path whose offset changes by at most ``max_step`` px per column
+    at ``step_cost`` per px. Returns refined rows (first row below the boundary), integer-valued floats.
+    """
+    h, w = gray.shape
+    if h < 8 or w < 2 or radius_px < 1:
+        return rows
+    base = np.round(rows).astype(np.int64)
+    offs = np.arange(-radius_px - 2, radius_px + 2)  # rows needed for d at offsets -R..R
+    cols = np.arange(w)
+    yy = np.clip(base[None, :] + offs[:, None], 0, h - 1)
+    band = gray[yy, cols[None, :]].astype(np.float32)  # (2R+4, W)
+    if smooth_px > 0:
+        band = cv2.GaussianBlur(band, (0, 0), sigmaX=smooth_px, sigmaY=1e-3,
+                                borderType=cv2.BORDER_REPLICATE)
+    d = (band[2:-1] + band[3:]) - (band[:-3] + band[1:-2])  # (2R+1, W): d at offsets -R..R
+    polarity = cv2.blur(d.sum(axis=0, keepdims=True), (max(3, w // 16) | 1, 1),
+                        borderType=cv2.BORDER_REPLICATE)[0]
+    resp = np.maximum(d * np.sign(polarity)[None, :], 0.0)
+    scale = float(np.percentile(resp, 95)) if resp.size else 0.0
+    if scale <= 1e-6:
+        return rows
+    score = np.minimum(resp / scale, 1.0)
+    score -= offset_cost * (np.abs(np.arange(-radius_px, radius_px + 1, dtype=np.float32)) / radius_px)[:, None]
+    path = _dp_path(np.ascontiguousarray(score, dtype=np.float32), int(max_step), float(step_cost))
+    return np.clip(base + path - radius_px, 0, h - 1).astype(np.float64)
+
 # --------------------------------------------------------------------------------------------------
 # public entry point
 
@@ -413,7 +498,7 @@ def extract_horizon(
     camera: CameraModel | None = None,
     pose: Pose | None = None,
     previous_rows: NDArray[np.float64] | None = None,
-    work_width_px: int = 320,
+    work_width_px: int | None = None,
     enhance: bool = False,
     min_length_frac: float = 0.03,
     rdp_epsilon_px: float = 1.0,
@@ -421,10 +506,13 @@ def extract_horizon(
     blur_sigma_px: tuple[float, float] = (4.0, 1.5),
     band_frac: float = 0.03,
     sigma_dist_frac: float | None = None,
+    dist_tail: float | None = None,
+    sigma_tail_frac: float = 0.25,
     deviation_cost: float = 6.0,
     window_frac: float = 0.4,
     max_slope: float = 3.0,
     min_seed_weight: float = 1e-4,
+    refine_px: int | None = None,
 ) -> HorizonResult:
     """Horizon-line extraction (thesis 3.1.4, eqs 11-16).
 
@@ -437,20 +525,33 @@ def extract_horizon(
         with both, ``W_dist`` (eq 16) uses the flat-ground horizon they predict (and that is the
         fallback when nothing is found); without, the level-camera horizon (the centre row).
     previous_rows : (W,) horizon of the previous frame; the preferred fallback when degraded.
-    work_width_px : images wider than this are processed on a scaled copy.
+    work_width_px : images wider than this are processed on a scaled copy (candidates and weights; the
+        chosen horizon is then refined at full resolution). Default 240 in ground mode, 160 in sky
+        mode: the skyline is a large structure, and on a coarser copy the texture of rock, vegetation and
+        cloud below and above it loses contrast against it; the far ground edge in fog is fainter and
+        thinner and needs the finer copy.
     enhance : apply CLAHE (eqs 19-20) before edge detection.
     min_length_frac : minimum candidate length as a fraction of the image width.
     rdp_epsilon_px : Ramer-Douglas-Peucker tolerance [work px].
     canny_percentile : Canny's high threshold is this percentile of the gradient magnitude (low = 0.4 x).
     blur_sigma_px : (sigma_x, sigma_y) of the Gaussian smoothing before Canny [work px].
     band_frac : height of the areas ``B`` and ``U`` (eqs 12-13) as a fraction of the image height.
-    sigma_dist_frac : sigma of ``G_sigma`` (eq 16) as a fraction of the image height; default 0.15 with
+    sigma_dist_frac : sigma of ``G_sigma`` (eq 16) as a fraction of the image height; default 0.04 with
         a pose, 0.5 without (ground), 0.35 / 0.6 in sky mode (skylines stand above the horizon).
+    dist_tail, sigma_tail_frac : ``W_dist = max(G_sigma(d), dist_tail * G_tail(d))`` with the broad kernel
+        ``G_tail`` of sigma ``sigma_tail_frac`` x H: with a pose the gravity-predicted flat-ground horizon
+        is accurate to a few pixels where the ground is level (a narrow core, so snow-to-rock ridges
+        tens of pixels above it lose to the faint ground edge), while rising terrain (cirque margins)
+        can put the true ground edge 50-100 px above it (the tail keeps those candidates alive).
+        Default 0.2 in ground mode with a pose, else 0 (plain eq 16).
     deviation_cost : greedy join: cost of one pixel of deviation from the current trajectory relative
         to one pixel of connection.
     window_frac : greedy join: how far ahead (fraction of the width) a candidate may start.
     max_slope : steepest candidate (|dy/dx|) kept and steepest trajectory extended.
     min_seed_weight : below this product weight the seed is not trusted and the result degrades.
+    refine_px : half-height [full px] of the band around the chosen horizon in which
+        :func:`refine_rows` snaps it to the strongest step edge at full resolution; default
+        ``ceil(2.5 / scale) + 2`` (9 px for a 640-wide image on a 240-wide work copy); 0 turns it off.
 
     Returns
     -------
@@ -465,6 +566,8 @@ def extract_horizon(
         raise ValueError(f"extract_horizon: mode must be one of {MODES}, got {mode!r}")
     h_full, w_full = image.shape[:2]
     gray_full = to_gray(image)
+    if work_width_px is None:
+        work_width_px = 160 if mode == "sky" else 240
     scale = min(1.0, work_width_px / w_full) if w_full > work_width_px else 1.0
     if scale < 1.0:
         w, h = max(1, int(round(w_full * scale))), max(1, int(round(h_full * scale)))
@@ -490,7 +593,9 @@ def extract_horizon(
     if sky:
         pred = h - pred
     if sigma_dist_frac is None:
-        sigma_dist_frac = (0.35 if have_prediction else 0.6) if sky else (0.15 if have_prediction else 0.5)
+        sigma_dist_frac = (0.35 if have_prediction else 0.6) if sky else (0.04 if have_prediction else 0.5)
+    if dist_tail is None:
+        dist_tail = 0.2 if have_prediction and not sky else 0.0
 
     # Step 1: seed region statistics.
     seed_mask = seed_region_mask(h, w)
@@ -510,6 +615,7 @@ def extract_horizon(
     weights = candidate_weights(
         gray, segments, seed_stats=stats, predicted_rows=pred, sigma_dist_px=max(sigma_dist_frac * h, 1.0),
         band_px=max(2, int(round(band_frac * h))), alpha=alpha,
+        dist_tail=dist_tail, sigma_tail_px=sigma_tail_frac * h,
     )
     total = weights["total"]
     seed = int(np.argmax(total)) if len(total) else -1
@@ -526,6 +632,10 @@ def extract_horizon(
         if sky:
             rows_work = h - rows_work
         rows = np.interp(np.arange(w_full), cols_work, rows_work) / sy
+        if refine_px is None:
+            refine_px = int(np.ceil(2.5 / min(sx, sy))) + 2
+        if refine_px > 0:
+            rows = refine_rows(gray_full, np.clip(rows, 0.0, h_full - 1.0), radius_px=refine_px)
         degraded = False
     else:
         pieces = []
