@@ -213,6 +213,29 @@ def eval_slope(
         typer.echo(f"wrote {out / 'metrics.json'}")
 
 
+@eval_app.command("terrain")
+def eval_terrain(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/eval/terrain"),
+    preset: Annotated[str, typer.Option(help="terrain preset for the simulated site")] = "undulating",
+    dem: Annotated[Path | None, typer.Option(help="a real DEM (GeoTIFF) instead of the preset")] = None,
+    radar: Annotated[Path | None, typer.Option(help="South Glacier radar survey .shp (with --dem)")] = None,
+    resolution: Annotated[float, typer.Option(help="map cell size [m]")] = 2.0,
+) -> None:
+    """Terrain map (thesis Table 7, Figures 52-57): trimesh vs GP landmarks vs GP landmarks + slopes."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.terrain import run_radar_eval, run_terrain_eval
+
+        if radar is not None and dem is None:
+            raise ValueError("--radar needs --dem (the DEM the survey is scored against)")
+        run_terrain_eval(
+            out, preset=preset, dem_path=None if dem is None else str(dem), resolution_m=resolution
+        )
+        if radar is not None:
+            run_radar_eval(out / "radar", survey_path=radar, dem_path=dem)
+        typer.echo(f"wrote {out / 'metrics.json'}")
+
+
 def main() -> None:
     app()
 

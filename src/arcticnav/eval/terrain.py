@@ -248,6 +248,7 @@ class TerrainEvalConfig:
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     selection: LandmarkSelection = field(default_factory=LandmarkSelection)
+    max_basis: int = 9000
     sweep: bool = True
     figures: bool = True
 
@@ -292,7 +293,8 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
         res = fit_hyperparameters(elev, slopes, kernel=kernel, solver=cfg.solver,
                                   fixed_lengthscales=cfg.fixed_lengthscales)
         kernel, se, sd = res.kernel, res.elevation_noise_scale, res.slope_noise_scale
-    gp = TerrainGP(kernel, solver=cfg.solver, domain=bounds, elevation_noise_scale=se, slope_noise_scale=sd)
+    gp = TerrainGP(kernel, solver=cfg.solver, domain=bounds, elevation_noise_scale=se, slope_noise_scale=sd,
+                   max_basis=cfg.max_basis)
     gp.fit(elevations=elev, slopes=slopes)
     return gp, time.perf_counter() - t0
 
@@ -597,13 +599,14 @@ def run_radar_eval(
     elevation_std_m: float = 1.0,
     seed: int = 0,
     solver: str = "scalable",
+    initial_lengthscale_m: float = 200.0,
     figures: bool = True,
 ) -> dict:
     """GP map from the South Glacier radar-survey surface elevations (``z_dem``), scored on held-out points.
 
     The survey points (lon/lat) are projected into the DEM's CRS; square blocks of ``block_m`` are held
     out at random (``holdout_frac`` of the blocks, so the held-out points are not next to training points
-    of the same track); the GP (hyperparameters fitted by eq 75, short + long SE terms) and the Delaunay
+    of the same track); the GP (one SE term, hyperparameters fitted by eq 75) and the Delaunay
     baseline are fitted on the rest and scored at the held-out points, and the GP over the DEM cells
     within the survey's convex hull.
     """
@@ -635,7 +638,7 @@ def run_radar_eval(
     elev = ElevationObs(xy[train], z[train], elevation_std_m**2)
     lo, hi = xy.min(0) - 200.0, xy.max(0) + 200.0
     bounds = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
-    k0 = SquaredExponential(float(np.var(z)) * 0.05, 100.0) + SquaredExponential(float(np.var(z)), 800.0)
+    k0 = SquaredExponential(float(np.var(z)), initial_lengthscale_m)
     t0 = time.perf_counter()
     gp = TerrainGP(k0, solver=solver, domain=bounds).fit(elevations=elev, optimize=True)
     fit_s = time.perf_counter() - t0
