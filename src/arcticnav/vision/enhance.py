@@ -15,19 +15,24 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["clahe", "to_gray"]
+__all__ = ["check_image", "clahe", "to_gray"]
 
 
-def _check_image(image: NDArray) -> NDArray:
+def check_image(image: NDArray, *, caller: str = "") -> NDArray:
+    """Validate a (H, W), (H, W, 1) or (H, W, 3) uint8 image; (H, W, 1) comes back as (H, W).
+
+    ``caller`` prefixes the ValueError message (``"extract_horizon: expected ..."``).
+    """
+    prefix = f"{caller}: " if caller else ""
     image = np.asarray(image)
     if image.size == 0:
-        raise ValueError("expected a non-empty (H, W) or (H, W, 3) uint8 image, got an empty array")
+        raise ValueError(f"{prefix}expected a non-empty (H, W) or (H, W, 3) uint8 image, got an empty array")
     if image.dtype != np.uint8:
-        raise ValueError(f"expected a uint8 image, got dtype {image.dtype}")
+        raise ValueError(f"{prefix}expected a uint8 image, got dtype {image.dtype}")
     if image.ndim == 3 and image.shape[2] == 1:
         image = image[..., 0]
     if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
-        raise ValueError(f"expected a (H, W) or (H, W, 3) uint8 image, got shape {image.shape}")
+        raise ValueError(f"{prefix}expected a (H, W) or (H, W, 3) uint8 image, got shape {image.shape}")
     return image
 
 
@@ -42,7 +47,7 @@ def to_gray(image: NDArray[np.uint8]) -> NDArray[np.uint8]:
     -------
     (H, W) uint8 luma (ITU-R 601 weights, ``cv2.COLOR_RGB2GRAY``); a new array.
     """
-    image = _check_image(image)
+    image = check_image(image)
     if image.ndim == 2:
         return image.copy()
     return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
@@ -73,7 +78,7 @@ def clahe(
     ------
     ValueError : empty image, wrong dtype or shape, non-positive clip limit or tile count.
     """
-    image = _check_image(image)
+    image = check_image(image)
     if not np.isfinite(clip_limit) or clip_limit <= 0:
         raise ValueError(f"clip_limit must be a positive number, got {clip_limit}")
     ty, tx = (int(t) for t in tiles)

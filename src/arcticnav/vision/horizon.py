@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from arcticnav.geometry import quat_to_matrix
 from arcticnav.types import CameraModel, Pose
-from arcticnav.vision.enhance import clahe, to_gray
+from arcticnav.vision.enhance import check_image, clahe, to_gray
 
 __all__ = [
     "HorizonCandidates",
@@ -476,19 +476,9 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     path = _dp_path(np.ascontiguousarray(score, dtype=np.float32), int(max_step), float(step_cost))
     return np.clip(base + path - radius_px, 0, h - 1).astype(np.float64)
 
+
 # --------------------------------------------------------------------------------------------------
 # public entry point
-
-
-def _check(image: NDArray) -> NDArray:
-    image = np.asarray(image)
-    if image.size == 0:
-        raise ValueError("extract_horizon: expected a non-empty (H, W) or (H, W, 3) uint8 image, got an empty array")
-    if image.dtype != np.uint8:
-        raise ValueError(f"extract_horizon: expected a uint8 image, got dtype {image.dtype}")
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
-        raise ValueError(f"extract_horizon: expected a (H, W) or (H, W, 3) uint8 image, got shape {image.shape}")
-    return image
 
 
 def extract_horizon(
@@ -561,7 +551,7 @@ def extract_horizon(
     ------
     ValueError : empty image, wrong dtype or shape, unknown mode.
     """
-    image = _check(image)
+    image = check_image(image, caller="extract_horizon")
     if mode not in MODES:
         raise ValueError(f"extract_horizon: mode must be one of {MODES}, got {mode!r}")
     h_full, w_full = image.shape[:2]
