@@ -152,3 +152,71 @@ def read_terrain_tif(path: str | Path) -> Terrain:
     lat, lon, alt, x0, y0, cell = (float(tags[f"ARCTICNAV_{k}"]) for k in _TAGS)
     name = tags.get("ARCTICNAV_NAME", path.stem)
     return Terrain(z, x0, y0, cell, GeodeticOrigin(lat, lon, alt), name=name, surface=surface)
+
+
+@dataclass(frozen=True, eq=False)
+class MapRaster:
+    """A terrain map read back from :func:`write_map_tif`: north-up (row 0 = northern edge)."""
+
+    mean_m: NDArray[np.float64]  # (ny, nx)
+    std_m: NDArray[np.float64] | None  # (ny, nx)
+    bounds: tuple[float, float, float, float]  # (xmin, xmax, ymin, ymax) outer cell edges [m]
+    resolution_m: float
+    crs_wkt: str
+
+
+def write_map_tif(
+    path: str | Path,
+    mean_m: NDArray[np.float64],
+    std_m: NDArray[np.float64] | None,
+    *,
+    bounds: tuple[float, float, float, float],
+    resolution_m: float,
+    origin: GeodeticOrigin,
+) -> None:
+    """Write a terrain map (band 1 mean, band 2 std, metres) in the traverse's CRS ``local_crs(origin)``.
+
+    ``mean_m``/``std_m`` are north-up (ny, nx) grids of cell centres covering ``bounds`` (xmin, xmax,
+    ymin, ymax: the outer cell edges) at ``resolution_m``, as ``TerrainGP.predict_grid`` returns them.
+    Written atomically. Raises ValueError (one line) on mismatched shapes or an unwritable path.
+    """
+    import rasterio
+    from rasterio.crs import CRS as RioCRS
+
+    path = Path(path)
+    mean = np.asarray(mean_m, dtype=np.float64)
+    xmin, xmax, ymin, ymax = (float(b) for b in bounds)
+    shape = (int(round((ymax - ymin) / resolution_m)), int(round((xmax - xmin) / resolution_m)))
+    if mean.shape != shape or (std_m is not None and np.shape(std_m) != shape):
+        raise ValueError(f"map grids must be {shape} for bounds {bounds} at {resolution_m} m, got {mean.shape}")
+    bands = [mean] if std_m is None else [mean, np.asarray(std_m, dtype=np.float64)]
+    profile = {
+        "driver": "GTiff", "width": shape[1], "height": shape[0], "count": len(bands), "dtype": "float32",
+        "crs": RioCRS.from_wkt(local_crs(origin).to_wkt()),
+        "transform": Affine(resolution_m, 0.0, xmin, 0.0, -resolution_m, ymax),
+        "compress": "deflate", "predictor": 3, "nodata": np.nan,
+    }
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with rasterio.open(tmp, "w", **profile) as ds:
+            for k, band in enumerate(bands, start=1):
+                ds.write(band.astype(np.float32), k)
+            ds.set_band_description(1, "elevation_mean_m")
+            if len(bands) == 2:
+                ds.set_band_description(2, "elevation_std_m")
+            ds.update_tags(ARCTICNAV_ORIGIN=repr((origin.lat_deg, origin.lon_deg, origin.alt_m)))
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"cannot write {path}: {reason}") from exc
+
+
+def read_map_tif(path: str | Path) -> MapRaster:
+    """Read a map written by :func:`write_map_tif` (mean, std, bounds, resolution, CRS)."""
+    path = Path(path)
+    with _open(path) as ds:
+        mean = ds.read(1).astype(np.float64)
+        std = ds.read(2).astype(np.float64) if ds.count >= 2 else None
+        b = ds.bounds
+        return MapRaster(mean, std, (b.left, b.right, b.bottom, b.top), float(ds.transform.a), ds.crs.to_wkt())
