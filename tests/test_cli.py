@@ -136,3 +136,34 @@ def test_image_commands_reject_unreadable_images(tmp_path, command):
     bad.write_bytes(b"not an image")
     extra = ["--fx", "1", "--fy", "1", "--cx", "1", "--cy", "1"] if command == "slope" else []
     _one_error_line(RUNNER.invoke(app, [command, str(bad), *extra, "--out", str(tmp_path / "o")]), "bad.png")
+
+
+def test_map_command_builds_a_geotiff_from_observation_files(tmp_path):
+    from arcticnav.io.geotiff import read_map_tif
+
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-30, 30, size=(150, 2))
+    z = 0.1 * xy[:, 0] + 0.05 * xy[:, 1]
+    np.savetxt(tmp_path / "elev.csv", np.column_stack([xy, z, np.full(150, 0.01)]), delimiter=",",
+               header="x_m,y_m,z_m,var_m2", comments="")
+    np.savetxt(tmp_path / "slopes.csv", np.column_stack([xy, np.full(150, 0.1), np.full(150, 0.05), np.full(150, 1e-4)]),
+               delimiter=",", header="x_m,y_m,dzdx,dzdy,var", comments="")
+    args = ["map", "--out", str(tmp_path / "map.tif"), "--bounds", "-20", "20", "-20", "20", "--origin-lat", "58.55",
+            "--origin-lon", "-134.45", "--elevations", str(tmp_path / "elev.csv"), "--slopes", str(tmp_path / "slopes.csv"),
+            "--resolution", "2"]
+    result = RUNNER.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    m = read_map_tif(tmp_path / "map.tif")
+    assert m.mean_m.shape == (20, 20)
+    xs = -20 + 2.0 * (np.arange(20) + 0.5)
+    ys = 20 - 2.0 * (np.arange(20) + 0.5)
+    plane = 0.1 * xs[None, :] + 0.05 * ys[:, None]
+    assert np.abs(m.mean_m - plane).max() < 0.05  # a plane is recovered inside the data
+    assert np.all(m.std_m > 0) and np.all(m.std_m < 0.5)
+
+
+def test_map_command_rejects_bad_observation_files(tmp_path):
+    (tmp_path / "elev.csv").write_text("x_m,y_m,height\n1,2,3\n")
+    args = ["map", "--out", str(tmp_path / "m.tif"), "--bounds", "0", "10", "0", "10", "--origin-lat", "58",
+            "--origin-lon", "-134", "--elevations", str(tmp_path / "elev.csv")]
+    _one_error_line(RUNNER.invoke(app, args), "z_m")

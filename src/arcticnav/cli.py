@@ -236,6 +236,46 @@ def eval_terrain(
         typer.echo(f"wrote {out / 'metrics.json'}")
 
 
+@app.command("map")
+def build_map(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option("--out", help="output GeoTIFF (band 1 mean, band 2 std)")],
+    bounds: Annotated[tuple[float, float, float, float], typer.Option(help="xmin xmax ymin ymax [m]")],
+    origin_lat: Annotated[float, typer.Option(help="geodetic origin of the world frame [deg]")],
+    origin_lon: Annotated[float, typer.Option(help="geodetic origin of the world frame [deg]")],
+    elevations: Annotated[Path | None, typer.Option(help="CSV x_m,y_m,z_m,var_m2")] = None,
+    slopes: Annotated[Path | None, typer.Option(help="CSV x_m,y_m,dzdx,dzdy,var")] = None,
+    resolution: Annotated[float, typer.Option(help="cell size [m]")] = 1.0,
+    lengthscale: Annotated[float, typer.Option(help="kernel length scale [m] (thesis: sqrt(315))")] = 17.7,
+    variance: Annotated[float, typer.Option(help="kernel variance [m^2]")] = 10.0,
+    optimize: Annotated[bool, typer.Option(help="fit the hyperparameters first (eq 75)")] = False,
+    origin_alt: Annotated[float, typer.Option(help="altitude of world z = 0 [m]")] = 0.0,
+) -> None:
+    """Gaussian-process terrain map (thesis ch. 5) from elevation and slope observation files."""
+    with _domain_errors(ctx):
+        import numpy as np
+
+        from arcticnav.io.geotiff import write_map_tif
+        from arcticnav.io.observations import ELEVATION_COLUMNS, SLOPE_COLUMNS, read_columns
+        from arcticnav.mapping import ElevationObs, SlopeObs, SquaredExponential, TerrainGP
+        from arcticnav.types import GeodeticOrigin
+
+        if elevations is None:
+            raise ValueError("--elevations is required (the map's mean is fitted to elevation observations)")
+        e = read_columns(elevations, ELEVATION_COLUMNS)
+        obs = {"elevations": ElevationObs(np.column_stack([e["x_m"], e["y_m"]]), e["z_m"], e["var_m2"])}
+        if slopes is not None:
+            s = read_columns(slopes, SLOPE_COLUMNS)
+            obs["slopes"] = SlopeObs(
+                np.column_stack([s["x_m"], s["y_m"]]), np.column_stack([s["dzdx"], s["dzdy"]]), s["var"]
+            )
+        gp = TerrainGP(kernel=SquaredExponential(variance, lengthscale), solver="scalable", domain=bounds)
+        grid = gp.fit(**obs, optimize=optimize).predict_grid(bounds, resolution)
+        write_map_tif(out, grid.mean, grid.std, bounds=bounds, resolution_m=resolution,
+                      origin=GeodeticOrigin(origin_lat, origin_lon, origin_alt))
+        typer.echo(f"wrote {out} ({grid.mean.shape[1]} x {grid.mean.shape[0]} cells)")
+
+
 def main() -> None:
     app()
 
