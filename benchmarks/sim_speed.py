@@ -59,7 +59,6 @@ def main() -> None:
     per_frame = int(round(1.0 / (cfg.camera.rate_hz * cfg.physics_dt_s)))
     render_s, truth_s, total_s = [], [], []
     for _ in range(args.frames):
-        t0 = time.perf_counter()
         world.step(per_frame)
         t1 = time.perf_counter()
         rgb, depth = renderer.render()

@@ -48,8 +48,10 @@ class OdometryConfig(_Model):
     scale_error_std_frac: float = Field(
         0.03, ge=0, description="std of a per-traverse constant track-speed scale error (soft snow)"
     )
-    effective_track_m: float = Field(
-        0.55, gt=0, description="track separation used by the odometry to turn speeds into yaw rate [m]"
+    effective_track_m: float | None = Field(
+        None, gt=0,
+        description="track separation used by the odometry to turn speeds into yaw rate [m]; "
+        "None: the simulated rover's tread separation",
     )
 
 
@@ -88,7 +90,6 @@ class RoverConfig(_Model):
     lateral_friction: float = Field(
         0.4, gt=0, description="road wheel-snow friction: lateral grip, and the resistance to turning"
     )
-    max_speed_mps: float = 1.0
     max_yaw_rate_radps: float = 0.8
 
 

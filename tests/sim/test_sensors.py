@@ -296,7 +296,7 @@ def test_encoder_noise_statistics():
 
 
 def test_odometry_reproducible_and_rejects_time_going_back():
-    cfg = OdometryConfig()
+    cfg = OdometryConfig(effective_track_m=0.5)
     runs = []
     for seed in (3, 3, 4):
         odom = OdometrySimulator(cfg, np.random.default_rng(seed))

@@ -80,3 +80,11 @@ def test_start_outside_terrain_is_rejected():
             Site(drivable, drivable, "small"), weather=weather_preset("overcast"), camera=CameraConfig(),
             rover=RoverConfig(), textures_cfg=TextureConfig(size_px=256), start_xy_m=(100.0, 0.0),
         )
+
+
+@pytest.mark.parametrize("omega", [0.05, 0.15])
+def test_gentle_turns_reach_the_command(omega):
+    # Path following needs small yaw rates: the servo's integral term leaves no steady error there.
+    speed, yaw_rate = _drive(_world(), 0.6, omega, 6.0)
+    assert yaw_rate == pytest.approx(omega, rel=0.1)
+    assert speed == pytest.approx(0.6, rel=0.05)

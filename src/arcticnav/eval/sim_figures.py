@@ -64,8 +64,8 @@ def traverse_map(traverse_dir: str | Path, out_png: str | Path, *, margin_m: flo
     truth_xy = np.array([t.base_pose.position_m[:2] for t in ground_truth(traverse_dir)])
     fixes = [f for f in open_traverse(traverse_dir).gps_fixes() if f.valid]
     gps_xy = np.array([f.position_enu_m[:2] for f in fixes]).reshape(-1, 2)
-    lo = np.minimum(truth_xy.min(axis=0), gps_xy.min(axis=0) if len(gps_xy) else truth_xy.min(axis=0)) - margin_m
-    hi = np.maximum(truth_xy.max(axis=0), gps_xy.max(axis=0) if len(gps_xy) else truth_xy.max(axis=0)) + margin_m
+    seen = np.vstack([truth_xy, gps_xy])
+    lo, hi = seen.min(axis=0) - margin_m, seen.max(axis=0) + margin_m
     xmin, xmax, ymin, ymax = terrain.bounds
     lo, hi = np.maximum(lo, [xmin, ymin]), np.minimum(hi, [xmax, ymax])
     i0, i1 = np.searchsorted(terrain.xs, [lo[0], hi[0]])

@@ -115,8 +115,11 @@ def record_traverse(
     follower = PurePursuit(path_xy, config.cruise_speed_mps, max_yaw_rate_radps=config.rover.max_yaw_rate_radps)
     gps = GpsSimulator(config.gps, site.drivable.origin, np.random.default_rng([config.seed, 1]))
     base0 = world.base_pose()
+    odometry_config = config.odometry
+    if odometry_config.effective_track_m is None:  # encoders and drive agree on the tread separation
+        odometry_config = odometry_config.model_copy(update={"effective_track_m": world.drive.track_m})
     odometry = OdometrySimulator(
-        config.odometry, np.random.default_rng([config.seed, 2]), start_position_m=base0.position_m,
+        odometry_config, np.random.default_rng([config.seed, 2]), start_position_m=base0.position_m,
         start_yaw_rad=float(quat_to_euler(base0.orientation_wxyz)[2]),
     )
     accel = Accelerometer(config.imu, np.random.default_rng([config.seed, 3]))

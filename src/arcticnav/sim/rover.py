@@ -110,21 +110,36 @@ class TrackDrive:
     yaw_inertia_kgm2: float
     traction_limit_n: float
     response_s: float = 0.01
+    integral_s: float = 0.05
 
     def track_speeds(self, v_mps: float, omega_radps: float) -> tuple[float, float]:
         """Left and right track surface speeds [m/s] for a body speed and yaw rate."""
         return v_mps - 0.5 * omega_radps * self.track_m, v_mps + 0.5 * omega_radps * self.track_m
 
     def traction(
-        self, v_cmd_mps: float, omega_cmd_radps: float, v_mps: float, omega_radps: float
-    ) -> tuple[float, float]:
-        """Left and right tread forces [N] along body x that drive the body towards the command."""
-        force = self.mass_kg * (v_cmd_mps - v_mps) / self.response_s
-        moment = self.yaw_inertia_kgm2 * (omega_cmd_radps - omega_radps) / self.response_s
+        self,
+        v_cmd_mps: float,
+        omega_cmd_radps: float,
+        v_mps: float,
+        omega_radps: float,
+        integral: tuple[float, float] = (0.0, 0.0),
+    ) -> tuple[float, float, bool]:
+        """Left and right tread forces [N] along body x driving the body towards the command.
+
+        A PI servo: ``integral`` holds the time integrals of the speed [m] and yaw-rate [rad] errors,
+        so rolling resistance and the wheels' lateral friction leave no steady error while traction
+        lasts. The third value says whether a tread hit the traction limit (the caller then stops
+        integrating: no wind-up).
+        """
+        e_v = v_cmd_mps - v_mps + integral[0] / self.integral_s
+        e_w = omega_cmd_radps - omega_radps + integral[1] / self.integral_s
+        force = self.mass_kg * e_v / self.response_s
+        moment = self.yaw_inertia_kgm2 * e_w / self.response_s
         left = 0.5 * force - moment / self.track_m
         right = 0.5 * force + moment / self.track_m
         limit = self.traction_limit_n
-        return max(-limit, min(limit, left)), max(-limit, min(limit, right))
+        saturated = abs(left) > limit or abs(right) > limit
+        return max(-limit, min(limit, left)), max(-limit, min(limit, right)), saturated
 
 
 def track_drive(rover: RoverConfig, gravity_mps2: float = 9.81) -> TrackDrive:

@@ -438,6 +438,8 @@ class OdometrySimulator:
         start = np.asarray(start_position_m, dtype=np.float64)
         if start.shape != (3,) or not np.all(np.isfinite(start)):
             raise ValueError(f"expected a finite (3,) start position [m], got {start_position_m!r}")
+        if config.effective_track_m is None:
+            raise ValueError("odometry needs effective_track_m (the recorder sets it from the rover geometry)")
         self.config = config
         (self._rng,) = rng.spawn(1)
         #: Per-traverse track-speed scale factor (1 = perfect encoders calibration).

@@ -307,6 +307,7 @@ class World:
         self.camera_in_base = camera_in_base(camera, rover)
         self.drive = track_drive(rover, gravity_mps2=float(-self.model.opt.gravity[2]))
         self._command = (0.0, 0.0)
+        self._servo_integral = (0.0, 0.0)  # PI state of the tread servo: (speed, yaw-rate) error integrals
         self._body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, "rover")
         self._treads = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"tread_{s}") for s in "lr"]
         self._velocity = np.zeros(6)
@@ -330,9 +331,15 @@ class World:
 
     def step(self, n: int = 1) -> None:
         """Advance ``n`` physics steps, updating the tread traction servo before each."""
+        dt = self.model.opt.timestep
+        v_cmd, w_cmd = self._command
         for _ in range(n):
             v, omega = self.body_velocity()
-            self.data.ctrl[self._treads] = self.drive.traction(*self._command, v, omega)
+            left, right, saturated = self.drive.traction(v_cmd, w_cmd, v, omega, self._servo_integral)
+            self.data.ctrl[self._treads] = (left, right)
+            if not saturated:
+                i_v, i_w = self._servo_integral
+                self._servo_integral = (i_v + (v_cmd - v) * dt, i_w + (w_cmd - omega) * dt)
             mujoco.mj_step(self.model, self.data)
 
     def settle(self, duration_s: float = 1.0) -> None:
@@ -358,6 +365,7 @@ class World:
         self.data.qpos[self._root_qpos : self._root_qpos + 3] = pose.position_m
         self.data.qpos[self._root_qpos + 3 : self._root_qpos + 7] = pose.orientation_wxyz
         self.data.qvel[:] = 0.0
+        self._servo_integral = (0.0, 0.0)
         mujoco.mj_forward(self.model, self.data)
 
     def base_pose(self) -> Pose:
