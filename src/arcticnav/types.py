@@ -166,3 +166,51 @@ def horizon_rows_from_mask(mask: NDArray[np.bool_]) -> FloatArray:
     first = np.argmax(mask, axis=0).astype(np.float64)
     first[~mask.any(axis=0)] = np.nan
     return first
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """An estimated (or true) body trajectory in world ENU, one row per time.
+
+    ``position_cov_m2`` is (N, 3, 3) position covariance and ``attitude_cov_rad2`` (N, 3, 3) covariance of
+    the small rotation (roll, pitch, yaw about the world axes); either is None when the estimator has none.
+    """
+
+    t_s: FloatArray  # (N,)
+    position_m: FloatArray  # (N, 3)
+    orientation_wxyz: FloatArray  # (N, 4)
+    position_cov_m2: FloatArray | None = None
+    attitude_cov_rad2: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.t_s)
+        if self.position_m.shape != (n, 3) or self.orientation_wxyz.shape != (n, 4):
+            raise ValueError(
+                f"trajectory shapes disagree: t {self.t_s.shape}, position {self.position_m.shape}, "
+                f"orientation {self.orientation_wxyz.shape}"
+            )
+        for name in ("position_cov_m2", "attitude_cov_rad2"):
+            cov = getattr(self, name)
+            if cov is not None and cov.shape != (n, 3, 3):
+                raise ValueError(f"{name} must be ({n}, 3, 3), got {cov.shape}")
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+@dataclass(frozen=True)
+class LandmarkMap:
+    """Landmark estimates exported by SLAM for the terrain map: world ENU positions and covariances."""
+
+    ids: NDArray[np.int64]  # (M,)
+    position_m: FloatArray  # (M, 3)
+    covariance_m2: FloatArray  # (M, 3, 3)
+    initial_range_m: FloatArray  # (M,) range from the camera when the landmark was created
+
+    def __post_init__(self) -> None:
+        m = len(self.ids)
+        if self.position_m.shape != (m, 3) or self.covariance_m2.shape != (m, 3, 3) or self.initial_range_m.shape != (m,):
+            raise ValueError("landmark map arrays disagree in length or shape")
+
+    def __len__(self) -> int:
+        return len(self.ids)
