@@ -182,6 +182,37 @@ def test_refine_rows_keeps_the_line_without_an_edge():
     assert refined.shape == (W,) and np.all(np.abs(refined - coarse) <= 7)
 
 
+def _fog_ramp_image(first_ground_row: int, ramp: tuple[int, ...], *, sky: int, ground: int, grain: float):
+    rng = np.random.default_rng(3)
+    img = np.full((H, W), float(sky))
+    img[first_ground_row:] = ground + rng.normal(0.0, grain, (H - first_ground_row, W))
+    for j, level in enumerate(ramp):  # far ground fading into the fog: a ramp of a few rows
+        img[first_ground_row + j] = level
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def test_refine_rows_starts_the_ground_at_the_top_of_a_fog_ramp():
+    from arcticnav.vision.horizon import refine_rows
+
+    # white-out: sky 233 over snow 214 through two faint rows (226, 223), as rendered on the plateau
+    img = _fog_ramp_image(200, (226, 223), sky=233, ground=214, grain=1.0)
+    refined = refine_rows(img, np.full(W, 203.0), radius_px=7)
+    assert np.median(refined) == 200.0
+    assert np.mean(refined == 200.0) >= 0.9
+
+
+def test_refine_rows_ignores_a_ramp_under_a_dark_textured_background():
+    from arcticnav.vision.horizon import refine_rows
+
+    # a dark mountain face brightening towards its foot is not a fog ramp: keep the steepest step
+    rng = np.random.default_rng(4)
+    img = np.full((H, W), 214.0) + rng.normal(0.0, 1.0, (H, W))
+    img[:200] = 100.0 + rng.normal(0.0, 12.0, (200, W))
+    img[196:200] += np.array([10.0, 20.0, 30.0, 40.0])[:, None]
+    refined = refine_rows(np.clip(img, 0, 255).astype(np.uint8), np.full(W, 203.0), radius_px=7)
+    assert np.median(refined) == 200.0
+
+
 def test_full_resolution_refinement_beats_the_work_copy():
     rows = np.ceil(CASES["tilted"])
     img = two_tone(rows)

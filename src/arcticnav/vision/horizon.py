@@ -457,14 +457,17 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     if h < 8 or w < 2 or radius_px < 1:
         return rows
     base = np.round(rows).astype(np.int64)
-    offs = np.arange(-radius_px - 2, radius_px + 2)  # rows needed for d at offsets -R..R
+    pad = _REFINE_PAD
+    offs = np.arange(-radius_px - pad, radius_px + 4)  # d at offsets -R..R needs y-2..y+1; pad for the walk
     cols = np.arange(w)
     yy = np.clip(base[None, :] + offs[:, None], 0, h - 1)
-    band = gray[yy, cols[None, :]].astype(np.float32)  # (2R+4, W)
+    raw = gray[yy, cols[None, :]].astype(np.float32)  # (2R+pad+4, W)
+    band = raw
     if smooth_px > 0:
         band = cv2.GaussianBlur(band, (0, 0), sigmaX=smooth_px, sigmaY=1e-3,
                                 borderType=cv2.BORDER_REPLICATE)
-    d = (band[2:-1] + band[3:]) - (band[:-3] + band[1:-2])  # (2R+1, W): d at offsets -R..R
+    n = 2 * radius_px + 1
+    d = (band[pad:pad + n] + band[pad + 1:pad + 1 + n]) - (band[pad - 2:pad - 2 + n] + band[pad - 1:pad - 1 + n])
     polarity = cv2.blur(d.sum(axis=0, keepdims=True), (max(3, w // 16) | 1, 1),
                         borderType=cv2.BORDER_REPLICATE)[0]
     resp = np.maximum(d * np.sign(polarity)[None, :], 0.0)
@@ -474,7 +477,41 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     score = np.minimum(resp / scale, 1.0)
     score -= offset_cost * (np.abs(np.arange(-radius_px, radius_px + 1, dtype=np.float32)) / radius_px)[:, None]
     path = _dp_path(np.ascontiguousarray(score, dtype=np.float32), int(max_step), float(step_cost))
-    return np.clip(base + path - radius_px, 0, h - 1).astype(np.float64)
+    k = path + pad  # band index of the first row below the steepest step
+    return np.clip(base + path - radius_px + _ramp_shift(band, raw, k, cols, walk_px=pad - 4), 0, h - 1
+                   ).astype(np.float64)
+
+
+#: Rows of band kept above the refinement search range: the ramp walk and its clean reference above.
+_REFINE_PAD = 8
+
+
+def _ramp_shift(band: NDArray[np.float32], raw: NDArray[np.float32], k: NDArray[np.int64],
+                cols: NDArray[np.int64], *, walk_px: int, departure: float = 0.25, texture: float = 0.05
+                ) -> NDArray[np.int64]:
+    """Move each column's boundary from the steepest step to the top of the intensity ramp.
+
+    A far horizon in fog or flat light is a ramp of a few pixels from the background level to the
+    ground's, and the ground begins where the intensity first departs from the background, not where it
+    changes fastest. The background level ``a`` is the band two to four rows above the walk range and
+    the ground level ``g`` one to two rows below the step; the boundary moves up over each consecutive
+    row (at most ``walk_px``) that differs from ``a`` by more than ``departure`` x ``|g - a|``, and
+    down by one when the first row below the step still looks like background. Returns the shift (rows).
+    """
+    ref = raw[[k - walk_px - 3, k - walk_px - 2, k - walk_px - 1], cols]
+    a = ref.mean(axis=0)
+    g = 0.5 * (raw[k + 1, cols] + raw[np.minimum(k + 2, raw.shape[0] - 1), cols])
+    step = g - a
+    tol = departure * np.abs(step)
+    rows_ref = np.stack([k - walk_px - 3, k - walk_px - 2, k - walk_px - 1])
+    grain = np.abs(np.diff(raw[rows_ref, cols[None, :]], axis=1)).mean(axis=0)  # horizontal texture
+    grain = np.append(grain, grain[-1])
+    # only where the background above is uniform (sky, fog), not a textured mountain face
+    flat = (np.ptp(ref, axis=0) <= tol) & (grain <= texture * np.abs(step) + 1.0) & (step < 0)
+    above = np.stack([(raw[k - j, cols] - a) * np.sign(step) > tol for j in range(1, walk_px + 1)])
+    up = np.cumprod(above, axis=0).sum(axis=0) * flat
+    down = ((raw[k, cols] - a) * np.sign(step) <= tol) & (up == 0) & flat
+    return down.astype(np.int64) - up
 
 
 # --------------------------------------------------------------------------------------------------
