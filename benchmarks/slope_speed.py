@@ -1,5 +1,7 @@
 """Speed of the slope estimators on one 640x480 frame, single-threaded (issue 6: dense incl. CLAHE <= 5 ms,
-sparse <= 10 ms, medians; wall and thread CPU time).
+sparse <= 10 ms, medians; wall and thread CPU time). ``sparse`` is the default per-block structure
+tensor, ``sparse_hough`` the thesis's per-block Hough vote; ``dense_stride1`` evaluates every pixel
+(without cell normalisation, which needs cells).
 
     .venv/bin/python benchmarks/slope_speed.py [--repeat 50] [--out slope_speed.json]
 
@@ -61,8 +63,10 @@ def main() -> None:
         "load_avg_1min_before": os.getloadavg()[0],
         "clahe": _median_ms(lambda: clahe(gray), args.repeat),
         "dense": _median_ms(lambda: dense_slopes(rgb, pr.mask, **kw), args.repeat),
-        "dense_stride1": _median_ms(lambda: dense_slopes(rgb, pr.mask, stride=1, **kw), max(5, args.repeat // 5)),
+        "dense_stride1": _median_ms(lambda: dense_slopes(rgb, pr.mask, stride=1, normalize_cells=False, **kw),
+                                    max(5, args.repeat // 5)),
         "sparse": _median_ms(lambda: sparse_slopes(rgb, pr.mask, **kw), args.repeat),
+        "sparse_hough": _median_ms(lambda: sparse_slopes(rgb, pr.mask, method="hough", **kw), args.repeat),
         "targets_ms": {"dense": 5.0, "sparse": 10.0},
     }
     res["load_avg_1min_after"] = os.getloadavg()[0]

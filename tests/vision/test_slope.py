@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -96,9 +97,37 @@ def test_sparse_rolled_plane(planes, roll_deg):
     sp = sparse_slopes(_u8(pr.image), pr.mask, camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
     truth = pr.slope_deg[sp.v_px.astype(int), sp.u_px.astype(int)]
     assert sp.slope_deg.size > 20
-    assert abs(np.nanmedian(sp.slope_deg - truth)) < 2.0
-    assert np.all(sp.votes >= 0)
+    near = pr.range_m[sp.v_px.astype(int), sp.u_px.astype(int)] < 15
+    err = (sp.slope_deg - truth)[near]
+    assert np.isfinite(err).mean() > 0.9
+    assert abs(np.nanmedian(err)) < 1.5 and np.nanstd(err) < 2.5
+    assert np.all(sp.votes > 0)
+    assert np.all((sp.coherence >= 0) & (sp.coherence <= 1))
     assert np.all(np.isnan(sp.field_deg[~pr.mask]))
+    assert np.all(np.isnan(sp.variance_deg2) == np.isnan(sp.slope_deg))
+    # every block has 64 x 64 px and at least 90 % ground
+    assert np.all(sp.votes >= 0.9 * 64 * 64) and np.all(sp.votes <= 64 * 64)
+
+
+@pytest.mark.parametrize("roll_deg", [-25, 25])
+def test_sparse_hough_thesis_variant(planes, roll_deg):
+    pr = planes[roll_deg]
+    sp = sparse_slopes(_u8(pr.image), pr.mask, camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz,
+                       method="hough")
+    truth = pr.slope_deg[sp.v_px.astype(int), sp.u_px.astype(int)]
+    assert sp.slope_deg.size > 20
+    assert abs(np.nanmedian(sp.slope_deg - truth)) < 2.0
+    assert np.all(sp.votes >= 0) and np.all(np.isnan(sp.coherence))
+
+
+def test_sparse_agrees_with_dense(planes):
+    pr = planes[12]
+    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    sp = sparse_slopes(_u8(pr.image), pr.mask, **args)
+    d = dense_slopes(_u8(pr.image), pr.mask, **args)
+    at = d.slope_deg[sp.v_px.astype(int), sp.u_px.astype(int)]
+    ok = np.isfinite(at) & np.isfinite(sp.slope_deg)
+    assert ok.sum() > 20 and np.median(np.abs(at[ok] - sp.slope_deg[ok])) < 1.5
 
 
 def test_masked_out_pixels_are_nan(planes):
@@ -140,10 +169,23 @@ def test_bad_input():
     d = dense_slopes(img, np.zeros_like(mask), camera=CAM)
     assert np.all(np.isnan(d.slope_deg))
     sp = sparse_slopes(img, np.zeros_like(mask), camera=CAM)
-    assert sp.slope_deg.size == 0 and np.all(np.isnan(sp.field_deg))
-    # a textureless image: no orientation, NaN rather than garbage
+    assert sp.slope_deg.size == 0 and np.all(np.isnan(sp.field_deg)) and sp.coherence.size == 0
+    with pytest.raises(ValueError, match="method"):
+        sparse_slopes(img, mask, camera=CAM, method="fft")
+    with pytest.raises(ValueError, match="multiple of stride"):
+        sparse_slopes(img, mask, camera=CAM, block=62)
+    with pytest.raises(ValueError, match="increase"):
+        dense_slopes(img, mask, camera=CAM, window=(91, 61, 45), range_edges_m=(5.0, 2.0))
+    with pytest.raises(ValueError, match="stride"):
+        dense_slopes(img, mask, camera=CAM, stride=0)
+    # a textureless image: no orientation, NaN rather than garbage (also with a single window, for
+    # which the range edges are ignored)
     d = dense_slopes(img, mask, camera=CAM)
     assert np.all(np.isnan(d.slope_deg))
+    d = dense_slopes(img, mask, camera=CAM, window=61)
+    assert np.all(np.isnan(d.slope_deg)) and np.all(d.window_px[mask] == 60)
+    sp = sparse_slopes(img, mask, camera=CAM)
+    assert sp.slope_deg.size > 0 and np.all(np.isnan(sp.slope_deg))
 
 
 def test_coherence_gate_drops_orientationless_texture(planes):
@@ -162,19 +204,63 @@ def test_coherence_gate_drops_orientationless_texture(planes):
     assert np.isnan(d.slope_deg[right]).mean() > 0.95
     assert np.isfinite(d.coherence[right]).all()
     assert np.nanmedian(d.coherence[right]) < 0.4 < np.nanmedian(d.coherence[left])
-    ungated = dense_slopes(img, pr.mask, min_coherence=0.0, **args)
+    ungated = dense_slopes(img, pr.mask, min_coherence=0.0, max_slope_deg=np.inf, **args)
     assert np.isfinite(ungated.slope_deg[right]).mean() > 0.95
+    # the noise's random orientations mostly invert to implausible slopes: the plausibility gate
+    implausible = dense_slopes(img, pr.mask, min_coherence=0.0, **args)
+    assert np.isnan(implausible.slope_deg[right]).mean() > 0.2
+    assert np.isfinite(implausible.slope_deg[left]).mean() > 0.99
 
 
 def test_stride_agrees_with_every_pixel(planes):
     pr = planes[-25]
-    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
-    a = dense_slopes(_u8(pr.image), pr.mask, stride=4, **args)
+    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz, normalize_cells=False,
+                grow_below_coherence=0.0, range_edges_m=(5.0,))
+    a = dense_slopes(_u8(pr.image), pr.mask, stride=4, window=(91, 121), **args)
     b = dense_slopes(_u8(pr.image), pr.mask, stride=1, window=(92, 124), **args)
     ctl = pr.mask & (pr.range_m > 1.5) & (pr.range_m < 15)
     diff = np.abs(a.slope_deg[ctl] - b.slope_deg[ctl])
     assert np.nanmedian(diff) < 0.3 and np.nanpercentile(diff, 95) < 1.0
     assert set(np.unique(a.window_px[pr.mask])) <= {92, 124}
+
+
+def test_windows_follow_range_and_grow_on_faint_texture(planes):
+    """Default windows: 124 px below 1.5 m, 92 px to 5 m, 76 px to 15 m, 44 px beyond, by flat-ground
+    range; on the analytic plane's far field the blurred grain has too little orientation for the small
+    windows, which grow, and that is what keeps the far field's error down."""
+    pr = planes[0]
+    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    d = dense_slopes(_u8(pr.image), pr.mask, **args)
+    fixed = dense_slopes(_u8(pr.image), pr.mask, grow_below_coherence=0.0, **args)
+    near = pr.mask & (pr.range_m < 1.2)
+    far = pr.mask & (pr.range_m > 10) & (pr.range_m < 15)
+    assert np.all(fixed.window_px[near] == 124) and np.all(d.window_px[near] == 124)
+    assert np.median(fixed.window_px[far]) <= 76
+    assert np.median(d.window_px[far]) > np.median(fixed.window_px[far])
+    def err(x):
+        return np.nanstd(x.slope_deg[far] - pr.slope_deg[far])
+
+    assert err(d) < 0.8 * err(fixed)
+    assert np.isfinite(d.slope_deg[far]).mean() > np.isfinite(fixed.slope_deg[far]).mean()
+
+
+def test_cell_normalisation_resists_a_straight_outline(planes):
+    """A flat, textureless patch (a melt pond) with a straight, high-contrast diagonal outline: with
+    energy-weighted cells the outline's gradient dominates every window it touches; normalised cells
+    give it one vote per cell, which halves the bias beside it (it does not remove it: the outline's
+    cells are more coherent than the grain's). Without the pond the same pixels err by ~1 deg."""
+    pr = planes[0]
+    img = _u8(pr.image).copy()
+    vv, uu = np.mgrid[0:480, 0:640]
+    pond = pr.mask & (vv > 300) & (uu > 380) & (vv - 300 > 0.6 * (640 - uu))
+    img[pond] = 60
+    args = dict(camera=pr.camera, camera_orientation_wxyz=pr.camera_orientation_wxyz)
+    dist = cv2.distanceTransform((~pond).astype(np.uint8), cv2.DIST_L2, 5)
+    near = pr.mask & ~pond & (dist > 2) & (dist < 40)
+    e_norm = np.nanmedian(np.abs(dense_slopes(img, pr.mask, **args).slope_deg[near] - pr.slope_deg[near]))
+    e_raw = np.nanmedian(np.abs(dense_slopes(img, pr.mask, normalize_cells=False, **args).slope_deg[near]
+                                - pr.slope_deg[near]))
+    assert e_norm < 4.5 and e_norm < 0.6 * e_raw
 
 
 def test_variance_model_grows_with_range_and_falls_with_coherence():

@@ -190,20 +190,28 @@ def render_textured_plane(
 
 DISTANCE_BANDS_M: tuple[tuple[float, float], ...] = ((0.0, 1.5), (1.5, 5.0), (5.0, 15.0), (15.0, np.inf))
 
-METHODS: tuple[str, ...] = ("dense", "dense_ungated", "dense_noclahe", "dense_uncorrected", "sparse",
-                             "sparse_noclahe")
+METHODS: tuple[str, ...] = ("dense", "dense_ungated", "dense_unnormalized", "dense_noclahe",
+                             "dense_uncorrected", "sparse", "sparse_noclahe", "sparse_hough")
 
 
 def estimate(method: str, rgb: NDArray, mask: NDArray, camera: CameraModel,
              orientation_wxyz: NDArray) -> NDArray[np.float32]:
-    """(H, W) slope field [deg] of one study method (names in :data:`METHODS`)."""
+    """(H, W) slope field [deg] of one study method (names in :data:`METHODS`).
+
+    ``dense``: the defaults; ``dense_ungated``: without the coherence and plausibility gates;
+    ``dense_unnormalized``: cells weighted by their gradient energy (the plain eqs 23-24);
+    ``dense_noclahe`` / ``sparse_noclahe``: without CLAHE; ``dense_uncorrected``: the thesis's direct
+    reading of the orientation; ``sparse``: per-block structure tensor; ``sparse_hough``: the thesis's
+    per-block Hough vote (eqs 21-22)."""
     from arcticnav.vision.slope import dense_slopes, sparse_slopes
 
     kw = dict(camera=camera, camera_orientation_wxyz=orientation_wxyz)
     if method == "dense":
         return dense_slopes(rgb, mask, **kw).slope_deg
     if method == "dense_ungated":
-        return dense_slopes(rgb, mask, min_coherence=0.0, **kw).slope_deg
+        return dense_slopes(rgb, mask, min_coherence=0.0, max_slope_deg=np.inf, **kw).slope_deg
+    if method == "dense_unnormalized":
+        return dense_slopes(rgb, mask, normalize_cells=False, **kw).slope_deg
     if method == "dense_noclahe":
         return dense_slopes(rgb, mask, enhance=False, **kw).slope_deg
     if method == "dense_uncorrected":
@@ -212,23 +220,29 @@ def estimate(method: str, rgb: NDArray, mask: NDArray, camera: CameraModel,
         return sparse_slopes(rgb, mask, **kw).field_deg
     if method == "sparse_noclahe":
         return sparse_slopes(rgb, mask, enhance=False, **kw).field_deg
+    if method == "sparse_hough":
+        return sparse_slopes(rgb, mask, method="hough", **kw).field_deg
     raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
 
 
 def fit_metrics(estimate_deg: NDArray, truth_deg: NDArray) -> dict[str, float]:
-    """Correlation r, best-fit line ``est = a truth + b``, error mean/std, R^2 of that line, count."""
+    """Correlation r, best-fit line ``est = a truth + b``, error mean/std, R^2 of that line, count, and
+    ``coverage``: the fraction of the pixels with a truth that have an estimate (the metrics are over
+    those)."""
     e = np.asarray(estimate_deg, np.float64)
     t = np.asarray(truth_deg, np.float64)
-    ok = np.isfinite(e) & np.isfinite(t)
+    has_truth = np.isfinite(t)
+    ok = np.isfinite(e) & has_truth
+    coverage = float(ok.sum() / max(int(has_truth.sum()), 1))
     e, t = e[ok], t[ok]
     if e.size < 10:
-        return {"n": int(e.size)}
+        return {"n": int(e.size), "coverage": coverage}
     a, b = np.polyfit(t, e, 1)
     r = float(np.corrcoef(t, e)[0, 1])
     err = e - t
-    return {"n": int(e.size), "r": r, "r2": r * r, "fit_slope": float(a), "fit_intercept_deg": float(b),
-            "error_mean_deg": float(err.mean()), "error_std_deg": float(err.std()),
-            "truth_std_deg": float(t.std())}
+    return {"n": int(e.size), "coverage": coverage, "r": r, "r2": r * r, "fit_slope": float(a),
+            "fit_intercept_deg": float(b), "error_mean_deg": float(err.mean()),
+            "error_std_deg": float(err.std()), "truth_std_deg": float(t.std())}
 
 
 def _ray_distance(depth_m: NDArray, camera: CameraModel) -> NDArray[np.float32]:
@@ -389,12 +403,15 @@ def run_slope_eval(
         samples = {k: np.concatenate(v) for k, v in cols.items()}
         metrics["pooled"][group] = {m: band_metrics(samples, m) for m in methods}
         tag = "shadows" if group == "shadows" else "main"
-        _scatter_figure(samples, ("dense", "sparse", "dense_uncorrected"), f"slope estimates, {group}",
+        _scatter_figure(samples, ("dense", "sparse", "sparse_hough", "dense_uncorrected"),
+                        f"slope estimates, {group}",
                         out / f"slope_scatter_{tag}.png")
         if group != "shadows":
             metrics["variance_model"] = _variance_table(samples)
             if "flat_range" in samples:
                 metrics["variance_fit"] = fit_variance_model(samples)
+                if "sparse" in samples:
+                    metrics["sparse_variance_fit"] = fit_range_variance(samples, "sparse")
     if examples:
         _field_figure(examples[:4], out / "slope_fields.png")
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
@@ -472,6 +489,30 @@ def fit_variance_model(samples: dict[str, NDArray], *, ref_coherence: float = 0.
                       "median_coherence": row[1], "std_deg": row[2], "n": row[3],
                       "model_std_deg": float(p)} for row, p in zip(rows, pred)],
             "fitted": z_spread(fitted), "default": z_spread(DEFAULT_DENSE_VARIANCE)}
+
+
+def fit_range_variance(samples: dict[str, NDArray], method: str, *, min_count: int = 200) -> dict:
+    """Fit ``std = base + per_m * range`` (no coherence term) to a method's errors binned by the
+    flat-ground range (``RANGE_BINS_M``), least squares on the bin stds weighted by sqrt(count); for the
+    sparse estimate's :class:`SlopeVarianceModel`."""
+    t, e = samples["truth"], samples[method]
+    r = np.minimum(np.nan_to_num(samples["flat_range"], nan=50.0), 50.0)
+    ok = np.isfinite(e) & np.isfinite(t)
+    err, r = (e - t)[ok], r[ok]
+    rows = []
+    for i in range(len(RANGE_BINS_M) - 1):
+        s = (r >= RANGE_BINS_M[i]) & (r < RANGE_BINS_M[i + 1] + (i == len(RANGE_BINS_M) - 2))
+        if s.sum() >= min_count:
+            rows.append((float(np.median(r[s])), float(np.std(err[s])), int(s.sum()), RANGE_BINS_M[i]))
+    if len(rows) < 2:
+        return {"n_bins": len(rows)}
+    rr, sd, nn = (np.array([row[k] for row in rows]) for k in range(3))
+    w = np.sqrt(nn)
+    a = np.stack([np.ones_like(rr), rr], axis=1) * w[:, None]
+    base, per_m = np.linalg.lstsq(a, sd * w, rcond=None)[0]
+    return {"base_deg": float(base), "per_m_deg": float(per_m),
+            "bins": [{"range_lo_m": row[3], "median_range_m": row[0], "std_deg": row[1], "n": row[2],
+                      "model_std_deg": float(base + per_m * row[0])} for row in rows]}
 
 
 def run_slope_cli(

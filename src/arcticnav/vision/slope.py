@@ -5,9 +5,10 @@ which the surface recedes from the camera, so its local image-gradient orientati
 surface's orientation. Two estimators measure that orientation:
 
 - :func:`dense_slopes`: per pixel, the least-squares orientation of the image gradient over a window
-  (the fingerprint ridge-orientation method, eqs 23-25), with its coherence;
-- :func:`sparse_slopes`: per block, the dominant line of a Hough transform of the CLAHE-enhanced,
-  Canny-edged image (eqs 21-22), with its vote count.
+  (the fingerprint ridge-orientation method, eqs 23-25), with its coherence; the structure tensor is
+  summed per 4x4 cell, each cell normalised to one vote, and the window grows with range;
+- :func:`sparse_slopes`: per block, the block's summed structure tensor (default), or the dominant
+  line of a Hough transform of the CLAHE-enhanced, Canny-edged image (eqs 21-22, the thesis).
 
 **From orientation to image-plane slope (the perspective correction).** The thesis reads the slope
 directly off the orientation angle. That is right only in the centre column of a level camera. Here the
@@ -39,6 +40,7 @@ modified.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import cv2
@@ -63,9 +65,18 @@ __all__ = [
     "flat_ground_range_m",
     "DEFAULT_DENSE_VARIANCE",
     "DEFAULT_SPARSE_VARIANCE",
+    "DEFAULT_MIN_COHERENCE",
+    "DEFAULT_SPARSE_MIN_COHERENCE",
+    "DEFAULT_MAX_SLOPE_DEG",
+    "DEFAULT_GROW_BELOW_COHERENCE",
+    "DEFAULT_WINDOWS_PX",
+    "DEFAULT_RANGE_EDGES_M",
 ]
 
 FloatArray = NDArray[np.float64]
+# LLVM fast-math flags for the compiled kernels: reassociation, reciprocals, fused multiply-adds and
+# approximate functions, but not "nnan"/"ninf": NaN marks "no estimate" and must survive.
+_FASTMATH = {"reassoc", "arcp", "contract", "afn", "nsz"}
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -99,7 +110,9 @@ def up_in_optical(camera_orientation_wxyz: NDArray | None = None) -> FloatArray:
     q = np.asarray(camera_orientation_wxyz, dtype=np.float64)
     if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) == 0:
         raise ValueError(f"camera_orientation_wxyz must be a finite non-zero (4,) quaternion, got {q!r}")
-    return quat_to_matrix(q).T @ np.array([0.0, 0.0, 1.0])
+    w, x, y, z = (q / np.linalg.norm(q)).tolist()
+    # R^T (0, 0, 1): the last row of R = quat_to_matrix(q), written out (this runs once per frame)
+    return np.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
 
 
 def flat_ground_range_m(
@@ -125,7 +138,7 @@ def flat_ground_range_m(
 # ----------------------------------------------------------------------------------------------------
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FASTMATH)
 def _invert_cs(  # pragma: no cover - compiled
     f0: float, f1: float, x: float, y: float, fx: float, fy: float, ux: float, uy: float, uz: float
 ) -> float:
@@ -205,27 +218,76 @@ def _invert_pixel(  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True)
+def _integral(sums: NDArray) -> NDArray:  # pragma: no cover - compiled
+    """(H + 1, W + 1, C) float64 summed-area table of ``sums`` (H, W, C)."""
+    h, w, nc = sums.shape
+    out = np.zeros((h + 1, w + 1, nc))
+    for i in range(h):
+        for c in range(nc):
+            run = 0.0
+            for j in range(w):
+                run += sums[i, j, c]
+                out[i + 1, j + 1, c] = out[i, j + 1, c] + run
+    return out
+
+
+@numba.njit(cache=True, fastmath=_FASTMATH)
 def _dense_kernel(  # pragma: no cover - compiled
-    jxx: NDArray, jxy: NDArray, jyy: NDArray, mask: NDArray, fx: float, fy: float, cx: float, cy: float,
-    ux: float, uy: float, uz: float, correct: bool,
-    slope: NDArray, coherence: NDArray,
+    integ: NDArray, sizes: NDArray, edges: NDArray, band_start: NDArray, grow_below: float,
+    evaluate: NDArray, fx: float, fy: float, cx: float, cy: float, ux: float, uy: float, uz: float,
+    correct: bool, has_range: bool, cam_h: float, min_coherence: float, max_slope: float,
+    slope: NDArray, coherence: NDArray, rng_out: NDArray, chosen: NDArray,
 ) -> None:
-    h, w = jxx.shape
+    """Per (coarse) pixel where ``evaluate`` is set: the window, eq 25, the correction and the gates.
+
+    ``integ``: summed-area table of the cell tensors [Jxx, Jxy, Jyy] (zero outside the grid, as a
+    constant border). The flat-ground range (camera ``cam_h`` above a level plane; NaN above the
+    horizon counts as beyond every edge; 5 m without ``has_range``) picks the range band, whose window
+    is ``sizes[band_start[band]]`` cells (``sizes`` increasing, odd); while that window's coherence is
+    below ``grow_below`` the next larger size is taken. Writes ``slope`` [deg] (NaN where the
+    coherence is below ``min_coherence`` or ``|slope| > max_slope``), ``coherence``, ``rng_out`` (the
+    flat-ground range, inf above the horizon) and ``chosen`` (the index into ``sizes``).
+    """
+    h, w = evaluate.shape
+    nk = sizes.size
+    ne = edges.size
     for i in range(h):
         y = (i - cy) / fy
         for j in range(w):
-            if not mask[i, j]:
+            if not evaluate[i, j]:
                 continue
-            a = jxx[i, j]
-            b = jxy[i, j]
-            c = jyy[i, j]
-            tr = a + c
+            x = (j - cx) / fx
+            rng = 5.0
+            if has_range:
+                ray_up = x * ux + y * uy + uz
+                rng = cam_h * np.sqrt(x * x + y * y + 1.0) / -ray_up if ray_up < 0.0 else np.inf
+            rng_out[i, j] = rng
+            band = 0
+            for e in range(ne):
+                if edges[e] < rng:
+                    band += 1
+            k = band_start[band]
+            while True:
+                half = sizes[k] // 2
+                i1 = max(i - half, 0)
+                i2 = min(i + half + 1, h)
+                j1 = max(j - half, 0)
+                j2 = min(j + half + 1, w)
+                a = integ[i2, j2, 0] - integ[i1, j2, 0] - integ[i2, j1, 0] + integ[i1, j1, 0]
+                b = integ[i2, j2, 1] - integ[i1, j2, 1] - integ[i2, j1, 1] + integ[i1, j1, 1]
+                c = integ[i2, j2, 2] - integ[i1, j2, 2] - integ[i2, j1, 2] + integ[i1, j1, 2]
+                tr = a + c
+                d = a - c
+                aniso = np.sqrt(d * d + 4.0 * b * b)
+                coh = aniso / tr if tr > 0.0 else 0.0
+                if coh >= grow_below or k == nk - 1:
+                    break
+                k += 1
+            chosen[i, j] = k
             if tr <= 0.0:
                 continue
-            d = a - c
-            aniso = np.sqrt(d * d + 4.0 * b * b)
-            coherence[i, j] = aniso / tr
-            if aniso <= 0.0:
+            coherence[i, j] = coh
+            if aniso <= 0.0 or coh < min_coherence:
                 continue
             # dominant gradient direction, eqs 23-25: 2 phi = atan2(2 Jxy, Jxx - Jyy), by half angles
             c2p = d / aniso
@@ -234,14 +296,44 @@ def _dense_kernel(  # pragma: no cover - compiled
             if b < 0:
                 f1 = -f1
             if correct:
-                slope[i, j] = np.degrees(_invert_cs(f0, f1, (j - cx) / fx, y, fx, fy, ux, uy, uz))
+                sl = np.degrees(_invert_cs(f0, f1, x, y, fx, fy, ux, uy, uz))
             else:
                 phi = np.arctan2(f1, f0)
                 # thesis reading: the texture elongation's angle from the image rows, up-right positive
                 # (elongation = phi + 90 deg; image v points down)
                 ang = -(phi + 0.5 * np.pi)
                 ang = (ang + 0.5 * np.pi) % np.pi - 0.5 * np.pi
-                slope[i, j] = np.degrees(ang)
+                sl = np.degrees(ang)
+            if abs(sl) <= max_slope:
+                slope[i, j] = sl
+
+
+def _run_kernel(
+    sums: NDArray, evaluate: NDArray, sizes: list[int], edges: tuple[float, ...], band_start: list[int],
+    grow_below: float, camera: CameraModel | None, up: FloatArray, s: float, r0: int, cam_h: float,
+    correct: bool, min_coherence: float, max_slope_deg: float, model: SlopeVarianceModel,
+) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """:func:`_dense_kernel` on a grid of cells ``s`` px wide whose first row starts at image row
+    ``r0`` (cell centres at ``r0 + k s + (s - 1) / 2``). Returns ``(slope, coherence, variance,
+    chosen size index)`` per cell."""
+    hc, wc = evaluate.shape
+    off = 0.5 * (s - 1)
+    if camera is not None:
+        fx, fy = camera.fx_px / s, camera.fy_px / s
+        cx, cy = (camera.cx_px - off) / s, (camera.cy_px - r0 - off) / s
+    else:
+        fx = fy = 1.0
+        cx = cy = 0.0
+    slope_c = np.full((hc, wc), np.nan, np.float32)
+    coh_c = np.full((hc, wc), np.nan, np.float32)
+    rng_c = np.full((hc, wc), np.nan, np.float32)
+    chosen = np.zeros((hc, wc), np.int64)
+    _dense_kernel(_integral(sums), np.asarray(sizes, np.int64), np.asarray(edges, np.float64),
+                  np.asarray(band_start, np.int64), float(grow_below), evaluate, fx, fy, cx, cy,
+                  float(up[0]), float(up[1]), float(up[2]), bool(correct), camera is not None,
+                  float(cam_h), float(min_coherence), float(max_slope_deg),
+                  slope_c, coh_c, rng_c, chosen)
+    return slope_c, coh_c, model.variance_deg2(rng_c, coh_c), chosen
 
 
 def slope_from_orientation(
@@ -292,14 +384,14 @@ class SlopeVarianceModel:
     ref_coherence`` to the power ``coherence_power``; fitted in the accuracy study
     (``arcticnav eval slope``, docs/slope.md). Range is the flat-ground range when no depth is known.
     The defaults are the dense estimator's fit (:func:`arcticnav.eval.slope.fit_variance_model`, 100
-    frames x 3 sites x overcast/flat_light, gated pixels): z-score std 1.04, 95 % of errors within 2
-    predicted std.
+    frames x 3 sites x overcast/flat_light, gated pixels, the estimator of docs/slope.md): z-score
+    std 1.04, 76 % of the errors within 1 predicted std and 95 % within 2.
     """
 
-    base_deg: float = 1.36
-    per_m_deg: float = 0.026
+    base_deg: float = 1.13
+    per_m_deg: float = 0.019
     ref_coherence: float = 0.8
-    coherence_power: float = 0.64
+    coherence_power: float = 0.61
     min_coherence: float = 0.02
     far_range_m: float = 50.0
 
@@ -315,7 +407,14 @@ class SlopeVarianceModel:
 
 DEFAULT_DENSE_VARIANCE = SlopeVarianceModel()
 DEFAULT_MIN_COHERENCE = 0.4  #: dense confidence gate (docs/slope.md)
-DEFAULT_SPARSE_VARIANCE = SlopeVarianceModel(base_deg=2.0, per_m_deg=0.15, ref_coherence=1.0,
+DEFAULT_MAX_SLOPE_DEG = 45.0  #: plausibility gate (docs/slope.md)
+DEFAULT_GROW_BELOW_COHERENCE = 0.7  #: dense windows grow below this coherence (docs/slope.md)
+DEFAULT_SPARSE_MIN_COHERENCE = 0.4  #: sparse (block tensor) confidence gate (docs/slope.md)
+DEFAULT_WINDOWS_PX: tuple[int, ...] = (121, 91, 75, 45)  #: dense windows by flat-ground range
+DEFAULT_RANGE_EDGES_M: tuple[float, ...] = (1.5, 5.0, 15.0)  #: their range edges (docs/slope.md)
+#: sparse (block tensor) model: ``std = base + per_m * range`` fitted to the study's block errors
+#: (:func:`arcticnav.eval.slope.fit_range_variance`; 1.4-2.0 deg measured per range bin)
+DEFAULT_SPARSE_VARIANCE = SlopeVarianceModel(base_deg=1.59, per_m_deg=0.0082, ref_coherence=1.0,
                                              coherence_power=0.0)
 
 
@@ -390,87 +489,110 @@ class DenseSlopes:
     window_px: NDArray[np.int16]
 
 
-def _windows_by_range(
-    windows: tuple[int, ...], range_edges_m: tuple[float, ...], rng: NDArray[np.float32]
-) -> NDArray[np.intp]:
-    """Index into ``windows`` per pixel from the flat-ground range."""
-    idx = np.searchsorted(np.asarray(range_edges_m, dtype=np.float32), np.nan_to_num(rng, nan=np.inf))
-    return np.minimum(idx, len(windows) - 1)
-
-
 @numba.njit(cache=True)
 def _cell_sums(  # pragma: no cover - compiled
     g: NDArray, inner: NDArray, m: NDArray, s: int, r0: int, hc: int, wc: int
 ) -> tuple[NDArray, NDArray]:
     """Scharr gradient products of the enhanced image ``g`` (uint8) summed over ``s`` x ``s`` cells.
 
-    Only pixels where ``inner`` (the eroded ground mask) is set vote. Rows from ``r0`` (a multiple of
-    ``s``). Returns ``(sums (hc, wc, 3) float64 [Jxx, Jxy, Jyy], ground pixel count per cell)``; image
-    borders are replicated.
+    Only pixels where ``inner`` (the eroded ground mask, 0/1) is set vote. Rows from ``r0`` (a multiple
+    of ``s``). Returns ``(sums (hc, wc, 3) float64 [Jxx, Jxy, Jyy], ground pixel count per cell)``;
+    image borders are replicated. Row by row: the products of a row in int32 (|Scharr| <= 4080, so a
+    product and a sum of four fit), then summed per cell.
     """
     h, w = g.shape
     sums = np.zeros((hc, wc, 3))
     count = np.zeros((hc, wc), np.int32)
-    for i in range(r0, h):
+    pxx = np.zeros(w + s, np.int32)  # per-pixel products of the current row, padded to whole cells
+    pxy = np.zeros(w + s, np.int32)
+    pyy = np.zeros(w + s, np.int32)
+    mk = np.zeros(w + s, np.int32)
+    for i in range(r0, min(h, r0 + hc * s)):
         ci = (i - r0) // s
-        if ci >= hc:
-            break
         im = i - 1 if i > 0 else 0
         ip = i + 1 if i < h - 1 else h - 1
-        for j in range(w):
-            if m[i, j]:
-                count[ci, j // s] += 1
-            if not inner[i, j]:
-                continue
+        gm, gc, gp, ii, mi = g[im], g[i], g[ip], inner[i], m[i]
+        for j in range(1, w - 1):  # interior columns, no clamping (vectorises)
+            d0 = np.int32(gp[j - 1]) - np.int32(gm[j - 1])
+            d1 = np.int32(gp[j]) - np.int32(gm[j])
+            d2 = np.int32(gp[j + 1]) - np.int32(gm[j + 1])
+            e0 = np.int32(gm[j + 1]) - np.int32(gm[j - 1])
+            e1 = np.int32(gc[j + 1]) - np.int32(gc[j - 1])
+            e2 = np.int32(gp[j + 1]) - np.int32(gp[j - 1])
+            k = np.int32(ii[j])
+            x = k * (3 * (e0 + e2) + 10 * e1)  # Scharr 3x3
+            y = k * (3 * (d0 + d2) + 10 * d1)
+            pxx[j] = x * x
+            pxy[j] = x * y
+            pyy[j] = y * y
+            mk[j] = np.int32(mi[j])
+        for j in (0, w - 1):  # border columns, replicated
             jm = j - 1 if j > 0 else 0
             jp = j + 1 if j < w - 1 else w - 1
-            a00 = np.float64(g[im, jm])
-            a01 = np.float64(g[im, j])
-            a02 = np.float64(g[im, jp])
-            a10 = np.float64(g[i, jm])
-            a12 = np.float64(g[i, jp])
-            a20 = np.float64(g[ip, jm])
-            a21 = np.float64(g[ip, j])
-            a22 = np.float64(g[ip, jp])
-            gx = 3.0 * (a02 - a00 + a22 - a20) + 10.0 * (a12 - a10)  # Scharr 3x3
-            gy = 3.0 * (a20 - a00 + a22 - a02) + 10.0 * (a21 - a01)
-            cj = j // s
-            sums[ci, cj, 0] += gx * gx
-            sums[ci, cj, 1] += gx * gy
-            sums[ci, cj, 2] += gy * gy
+            x = 3 * (np.int32(gm[jp]) - np.int32(gm[jm]) + np.int32(gp[jp]) - np.int32(gp[jm])) \
+                + 10 * (np.int32(gc[jp]) - np.int32(gc[jm]))
+            y = 3 * (np.int32(gp[jm]) - np.int32(gm[jm]) + np.int32(gp[jp]) - np.int32(gm[jp])) \
+                + 10 * (np.int32(gp[j]) - np.int32(gm[j]))
+            k = np.int32(ii[j])
+            pxx[j] = k * x * x
+            pxy[j] = k * x * y
+            pyy[j] = k * y * y
+            mk[j] = np.int32(mi[j])
+        if s == 4:  # the default, unrolled
+            for cj in range(wc):
+                j = 4 * cj
+                sums[ci, cj, 0] += pxx[j] + pxx[j + 1] + pxx[j + 2] + pxx[j + 3]
+                sums[ci, cj, 1] += pxy[j] + pxy[j + 1] + pxy[j + 2] + pxy[j + 3]
+                sums[ci, cj, 2] += pyy[j] + pyy[j + 1] + pyy[j + 2] + pyy[j + 3]
+                count[ci, cj] += mk[j] + mk[j + 1] + mk[j + 2] + mk[j + 3]
+        else:
+            for cj in range(wc):
+                for j in range(cj * s, cj * s + s):
+                    sums[ci, cj, 0] += pxx[j]
+                    sums[ci, cj, 1] += pxy[j]
+                    sums[ci, cj, 2] += pyy[j]
+                    count[ci, cj] += mk[j]
     return sums, count
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FASTMATH)
 def _upsample(  # pragma: no cover - compiled
     m: NDArray, slope_c: NDArray, coh_c: NDArray, var_c: NDArray, win_c: NDArray, s: int, r0: int,
     slope: NDArray, coh: NDArray, var: NDArray, win: NDArray,
 ) -> None:
     """Bilinear, NaN-aware up-sampling of the coarse fields (cell centres at ``r0 + k s + (s-1)/2``)
-    to the masked full-resolution pixels; the window side is taken from the pixel's own cell."""
+    to the masked full-resolution pixels; the window side is taken from the pixel's own cell. Every
+    output pixel is written (NaN, or 0 for ``win``, off the mask and where no estimate is near).
+
+    Separable: each output row first interpolates the coarse rows (values weighted by their
+    finiteness, then normalised), then each pixel its two coarse columns; where both columns have the
+    same weight (all neighbours finite, the common case) that is a plain linear interpolation."""
     h, w = m.shape
     hc, wc = slope_c.shape
-    # premultiplied planes: [slope w, var w, w, coh wc, wc] with w = finite slope, wc = finite coherence
-    pl = np.zeros((hc, wc, 5), np.float32)
-    for i in range(hc):
-        for j in range(wc):
-            if np.isfinite(slope_c[i, j]):
-                pl[i, j, 0] = slope_c[i, j]
-                pl[i, j, 1] = var_c[i, j]
-                pl[i, j, 2] = 1.0
-            if np.isfinite(coh_c[i, j]):
-                pl[i, j, 3] = coh_c[i, j]
-                pl[i, j, 4] = 1.0
+    fin = np.isfinite(slope_c)
+    finc = np.isfinite(coh_c)
     ja = np.empty(w, np.int64)
     jb = np.empty(w, np.int64)
+    jo = np.empty(w, np.int64)
     bw = np.empty(w, np.float32)
     for j in range(w):
+        jo[j] = min(j // s, wc - 1)
         fj = (j + 0.5) / s - 0.5
         j0 = int(np.floor(fj))
         bw[j] = fj - j0
         ja[j] = min(max(j0, 0), wc - 1)
         jb[j] = min(max(j0 + 1, 0), wc - 1)
-    rb = np.empty((wc, 5), np.float32)  # the coarse planes interpolated to the current row
+    # per coarse column of the current row: normalised slope, variance, coherence and their weights
+    nan = np.float32(np.nan)
+    slope[:r0] = nan
+    coh[:r0] = nan
+    var[:r0] = nan
+    win[:r0] = 0
+    rs = np.empty(wc, np.float32)
+    rv = np.empty(wc, np.float32)
+    rw = np.empty(wc, np.float32)
+    rc = np.empty(wc, np.float32)
+    rcw = np.empty(wc, np.float32)
     for i in range(r0, h):
         fi = (i - r0 + 0.5) / s - 0.5
         i0 = int(np.floor(fi))
@@ -479,22 +601,110 @@ def _upsample(  # pragma: no cover - compiled
         ib = min(max(i0 + 1, 0), hc - 1)
         own_i = min((i - r0) // s, hc - 1)
         for jc in range(wc):
-            for ch in range(5):
-                rb[jc, ch] = (1 - a) * pl[ia, jc, ch] + a * pl[ib, jc, ch]
+            wa = np.float32(1.0 - a) if fin[ia, jc] else np.float32(0.0)
+            wb = a if fin[ib, jc] else np.float32(0.0)
+            ws = wa + wb
+            rw[jc] = ws
+            if ws > 0:
+                sa = slope_c[ia, jc] if wa > 0 else np.float32(0.0)
+                sb = slope_c[ib, jc] if wb > 0 else np.float32(0.0)
+                va = var_c[ia, jc] if wa > 0 else np.float32(0.0)
+                vb = var_c[ib, jc] if wb > 0 else np.float32(0.0)
+                rs[jc] = (wa * sa + wb * sb) / ws
+                rv[jc] = (wa * va + wb * vb) / ws
+            else:
+                rs[jc] = 0.0
+                rv[jc] = 0.0
+            wa = np.float32(1.0 - a) if finc[ia, jc] else np.float32(0.0)
+            wb = a if finc[ib, jc] else np.float32(0.0)
+            ws = wa + wb
+            rcw[jc] = ws
+            if ws > 0:
+                ca = coh_c[ia, jc] if wa > 0 else np.float32(0.0)
+                cb = coh_c[ib, jc] if wb > 0 else np.float32(0.0)
+                rc[jc] = (wa * ca + wb * cb) / ws
+            else:
+                rc[jc] = 0.0
+        mi = m[i]
+        wi = win_c[own_i]
         for j in range(w):
-            if not m[i, j]:
+            if not mi[j]:
+                slope[i, j] = nan
+                var[i, j] = nan
+                coh[i, j] = nan
+                win[i, j] = 0
                 continue
+            slope[i, j] = nan
+            var[i, j] = nan
+            coh[i, j] = nan
             b = bw[j]
             j1 = ja[j]
             j2 = jb[j]
-            ws = (1 - b) * rb[j1, 2] + b * rb[j2, 2]
-            if ws > 1e-3:
-                slope[i, j] = ((1 - b) * rb[j1, 0] + b * rb[j2, 0]) / ws
-                var[i, j] = ((1 - b) * rb[j1, 1] + b * rb[j2, 1]) / ws
-            wcoh = (1 - b) * rb[j1, 4] + b * rb[j2, 4]
-            if wcoh > 1e-3:
-                coh[i, j] = ((1 - b) * rb[j1, 3] + b * rb[j2, 3]) / wcoh
-            win[i, j] = win_c[own_i, min(j // s, wc - 1)]
+            w1 = rw[j1]
+            w2 = rw[j2]
+            if w1 == w2:
+                if w1 > 0:
+                    slope[i, j] = rs[j1] + b * (rs[j2] - rs[j1])
+                    var[i, j] = rv[j1] + b * (rv[j2] - rv[j1])
+            else:
+                p1 = (1 - b) * w1
+                p2 = b * w2
+                ws = p1 + p2
+                if ws > 1e-3:
+                    slope[i, j] = (p1 * rs[j1] + p2 * rs[j2]) / ws
+                    var[i, j] = (p1 * rv[j1] + p2 * rv[j2]) / ws
+            w1 = rcw[j1]
+            w2 = rcw[j2]
+            if w1 == w2:
+                if w1 > 0:
+                    coh[i, j] = rc[j1] + b * (rc[j2] - rc[j1])
+            else:
+                p1 = (1 - b) * w1
+                p2 = b * w2
+                ws = p1 + p2
+                if ws > 1e-3:
+                    coh[i, j] = (p1 * rc[j1] + p2 * rc[j2]) / ws
+            win[i, j] = wi[jo[j]]
+
+
+def _enhanced(gray: NDArray[np.uint8], first_row: int, enhance: bool, clip_limit: float,
+              tiles: tuple[int, int]) -> NDArray[np.uint8]:
+    """CLAHE (thesis 3.2.1) of the rows from the first ground row down (the masked foreground, as in
+    thesis Figure 27; the sky's histogram does not take part), tiles of the same height as over the
+    whole image. Rows above are returned unenhanced (no ground pixel's gradient reads them)."""
+    if not enhance:
+        return gray
+    h = gray.shape[0]
+    ty = max(1, round(tiles[0] * (h - first_row) / h))
+    g = gray.copy()
+    g[first_row:] = _clahe(np.ascontiguousarray(gray[first_row:]), clip_limit=clip_limit,
+                           tiles=(ty, int(tiles[1])))
+    return g
+
+
+def _tensor_cells(
+    g: NDArray[np.uint8], m: NDArray[np.bool_], s: int, r0: int, normalize: bool, floor: float
+) -> tuple[NDArray, NDArray, int, int]:
+    """Structure-tensor sums (eqs 23-24) per ``s`` x ``s`` cell from row ``r0``, optionally normalised.
+
+    Scharr gradients inside the ground eroded by 2 px (the horizon and mask edges do not vote).
+    ``normalize``: each cell's tensor is divided by its trace plus ``floor`` times the median cell trace,
+    so that every textured cell has about one vote whatever its contrast: a few strong straight edges
+    (a melt pond's or an ice patch's outline, a cast shadow) no longer outweigh the grain of the whole
+    window, and near-textureless cells (trace under the floor) keep a small weight.
+    Returns ``(sums (hc, wc, 3), ground pixel count (hc, wc), hc, wc)``.
+    """
+    h, w = g.shape
+    inner = cv2.erode(m.view(np.uint8), np.ones((5, 5), np.uint8))
+    hc, wc = -(-(h - r0) // s), -(-w // s)
+    sums, count = _cell_sums(g, inner, m, s, r0, hc, wc)
+    if normalize:
+        tr = sums[..., 0] + sums[..., 2]
+        pos = tr[tr > 0]
+        if pos.size:
+            ref = float(np.partition(pos, pos.size // 2)[pos.size // 2])
+            sums *= (1.0 / (tr + floor * ref))[..., None]
+    return sums, count, hc, wc
 
 
 def dense_slopes(
@@ -503,14 +713,18 @@ def dense_slopes(
     *,
     camera: CameraModel | None = None,
     camera_orientation_wxyz: NDArray | None = None,
-    window: int | tuple[int, ...] = (91, 121),
-    range_edges_m: tuple[float, ...] = (5.0,),
+    window: int | tuple[int, ...] = DEFAULT_WINDOWS_PX,
+    range_edges_m: tuple[float, ...] = DEFAULT_RANGE_EDGES_M,
     camera_height_m: float = 0.4,
     enhance: bool = True,
     clip_limit: float = 2.0,
     tiles: tuple[int, int] = (8, 8),
     correct: bool = True,
+    normalize_cells: bool = True,
+    cell_floor: float = 0.03,
+    grow_below_coherence: float = DEFAULT_GROW_BELOW_COHERENCE,
     min_coherence: float = DEFAULT_MIN_COHERENCE,
+    max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG,
     stride: int = 4,
     variance_model: SlopeVarianceModel = DEFAULT_DENSE_VARIANCE,
 ) -> DenseSlopes:
@@ -524,18 +738,33 @@ def dense_slopes(
     camera_orientation_wxyz : (4,) orientation of the optical frame relative to gravity (any z-up frame;
         e.g. the world ENU camera pose or :func:`camera_orientation_from_roll_pitch`); None: level.
     window : side [px] of the square averaging window of eqs 23-24, or several sides chosen per pixel by
-        the flat-ground range (growing with range; see ``range_edges_m``). Rounded to an odd number of
-        ``stride`` cells (91 -> 92 px, 121 -> 124 px at stride 4; ``window_px`` reports the side used).
-    range_edges_m : ``len(window) - 1`` range edges [m] between consecutive windows.
+        the flat-ground range (see ``range_edges_m``; pixels above the flat-ground horizon take the
+        last). Rounded to an odd number of ``stride`` cells (121 -> 124 px, 91 -> 92 px, 75 -> 76 px,
+        45 -> 44 px at stride 4; ``window_px`` reports the side used). The default is from the accuracy
+        study (docs/slope.md): large near the camera, where the grain is coarse in the image, small
+        far away, where the terrain varies within few pixels.
+    range_edges_m : ``len(window) - 1`` increasing range edges [m] between consecutive windows
+        (ignored for a single window).
     camera_height_m : camera height above the ground for the flat-ground range [m].
-    enhance : apply CLAHE first (thesis 3.2.1).
-    clip_limit, tiles : CLAHE settings.
+    enhance : apply CLAHE first (thesis 3.2.1), over the rows from the first ground row down.
+    clip_limit, tiles : CLAHE settings (``tiles`` as over the whole image).
     correct : apply the per-pixel perspective correction (module docstring); False gives the thesis's
         direct reading of the orientation (valid near a level camera's centre column only).
+    normalize_cells : give each ``stride`` x ``stride`` cell's structure tensor one vote (its tensor
+        divided by its trace plus ``cell_floor`` times the median cell trace) instead of a vote
+        proportional to its gradient energy, so strong straight edges (surface outlines, shadows) do not
+        dominate a window. Not meaningful at ``stride=1`` (single pixels carry no orientation).
+    cell_floor : see ``normalize_cells``.
+    grow_below_coherence : where the range's window has a coherence below this, the next larger of
+        the ``window`` sides is used instead (repeatedly): small windows only where the texture
+        carries a clear orientation at that scale. 0: windows by range only.
     min_coherence : the confidence gate: where the window's coherence is below this, the texture
         carries no usable orientation (untextured ice or water, mixed orientations at a surface
-        outline) and the slope is NaN (coherence is still returned). 0 disables the gate. The default
-        is chosen in the accuracy study (docs/slope.md).
+        outline) and the slope is NaN (coherence is still returned). 0 disables the gate.
+    max_slope_deg : plausibility gate: estimates steeper than this are NaN. The inversion of an
+        orientation no ground-like patch explains (rock streaks on a wall, a camera looking up a cliff)
+        runs off towards +-90 deg; the study's true image-plane slopes never exceed 40 deg.
+        ``inf`` disables it.
     stride : the structure tensor is summed over ``stride`` x ``stride`` cells, the window sums, eq 25
         and the correction are evaluated once per cell and bilinearly up-sampled (the window sums vary
         on the window's scale, tens of pixels); 1 = every pixel.
@@ -549,7 +778,8 @@ def dense_slopes(
     Raises
     ------
     ValueError
-        On wrong image dtype/shape, a mask of another shape, missing or mismatched intrinsics.
+        On wrong image dtype/shape, a mask of another shape, missing or mismatched intrinsics, bad
+        windows, edges or stride.
     """
     gray = _gray_u8(image)
     shape = gray.shape
@@ -558,59 +788,39 @@ def dense_slopes(
     windows = (window,) if isinstance(window, (int, np.integer)) else tuple(int(w) for w in window)
     if not windows or any(w < 3 for w in windows):
         raise ValueError(f"window sides must be >= 3 px, got {window}")
+    range_edges_m = () if len(windows) == 1 else tuple(float(e) for e in range_edges_m)
     if len(range_edges_m) != len(windows) - 1:
         raise ValueError(f"range_edges_m needs {len(windows) - 1} edges for windows {windows}")
-    if stride < 1:
-        raise ValueError(f"stride must be >= 1, got {stride}")
+    if any(b <= a for a, b in itertools.pairwise(range_edges_m)):
+        raise ValueError(f"range_edges_m must increase, got {range_edges_m}")
+    if not 1 <= stride <= 32:
+        raise ValueError(f"stride must be in [1, 32], got {stride}")
+    if not cell_floor > 0:
+        raise ValueError(f"cell_floor must be > 0, got {cell_floor}")
     if len(windows) > 1 and camera is None:
         raise ValueError("range-dependent windows need camera=; pass a single window otherwise")
-    nan = np.full(shape, np.nan, dtype=np.float32)
     rows = np.flatnonzero(m.any(axis=1))
     if rows.size == 0:
+        nan = np.full(shape, np.nan, dtype=np.float32)
         return DenseSlopes(nan, nan.copy(), nan.copy(), np.zeros(shape, np.int16))
     up = up_in_optical(camera_orientation_wxyz)
     s = int(stride)
-    # Preprocessing (3.2.1): CLAHE; Scharr gradients inside the ground only (eroded by 2 px, so the
-    # horizon edge does not vote), their products summed per stride x stride cell (eqs 23-24).
-    g = _clahe(gray, clip_limit=clip_limit, tiles=tiles) if enhance else gray
     m = np.ascontiguousarray(m)
-    inner = cv2.erode(m.view(np.uint8), np.ones((5, 5), np.uint8))
+    g = _enhanced(gray, int(rows[0]), enhance, clip_limit, tiles)
     r0 = (int(rows[0]) // s) * s  # cells above the ground hold no votes
-    hc, wc = -(-(shape[0] - r0) // s), -(-shape[1] // s)
-    sums, count = _cell_sums(g, inner, m, s, r0, hc, wc)
-    # Coarse pixel k sits at the centre of its cell, full-resolution r0 + k s + (s - 1) / 2.
-    off = 0.5 * (s - 1)
-    if camera is not None:
-        fx, fy = camera.fx_px / s, camera.fy_px / s
-        cx, cy = (camera.cx_px - off) / s, (camera.cy_px - r0 - off) / s
-        rng_c = flat_ground_range_m(CameraModel(wc, hc, fx, fy, cx, cy), up, camera_height_m=camera_height_m)
-    else:
-        fx = fy = 1.0
-        cx = cy = 0.0
-        rng_c = np.full((hc, wc), 5.0, np.float32)
-    # Eqs 23-24: window sums over an odd number of cells per window size, chosen by range.
-    cells = [max(1, int(round(w / s))) | 1 for w in windows]
-    sel_c = np.zeros((hc, wc), np.intp) if len(windows) == 1 else _windows_by_range(windows, range_edges_m, rng_c)
-    j = None
-    for k, nw in enumerate(cells):
-        pick = sel_c == k
-        if not pick.any():
-            continue
-        box = cv2.boxFilter(sums, -1, (nw, nw), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        j = box if j is None else np.where(pick[..., None], box, j)
+    sums, count, _, _ = _tensor_cells(g, m, s, r0, normalize_cells, cell_floor)
+    # Eqs 23-24: window sums over an odd number of cells per window size; the window chosen by
+    # range, grown where its coherence is low; eq 25, the perspective correction, the gates and the
+    # variance per cell.
+    cells = [max(1, round(w / s)) | 1 for w in windows]
+    sizes = sorted(set(cells))
     evaluate = cv2.dilate((count > 0).view(np.uint8), np.ones((3, 3), np.uint8)).view(np.bool_)
-    slope_c = np.full((hc, wc), np.nan, np.float32)
-    coh_c = np.full((hc, wc), np.nan, np.float32)
-    # Eq 25, the perspective correction and the coherence gate per cell.
-    _dense_kernel(np.ascontiguousarray(j[..., 0]), np.ascontiguousarray(j[..., 1]),
-                  np.ascontiguousarray(j[..., 2]), evaluate, fx, fy, cx, cy,
-                  up[0], up[1], up[2], correct, slope_c, coh_c)
-    if min_coherence > 0:
-        slope_c[~(coh_c >= min_coherence)] = np.nan
-    var_c = variance_model.variance_deg2(rng_c, coh_c)
-    win_c = (np.asarray(cells, np.int16) * s)[sel_c]
-    slope, coherence, var = nan, nan.copy(), nan.copy()
-    win = np.zeros(shape, np.int16)
+    slope_c, coh_c, var_c, chosen = _run_kernel(
+        sums, evaluate, sizes, range_edges_m, [sizes.index(c) for c in cells], grow_below_coherence,
+        camera, up, s, r0, camera_height_m, correct, min_coherence, max_slope_deg, variance_model)
+    win_c = (np.asarray(sizes, np.int16) * s)[chosen]
+    slope, coherence, var = (np.empty(shape, np.float32) for _ in range(3))
+    win = np.empty(shape, np.int16)
     _upsample(m, slope_c, coh_c, var_c, win_c, s, r0, slope, coherence, var, win)
     return DenseSlopes(slope, coherence, var, win)
 
@@ -722,11 +932,14 @@ class SparseSlopes:
     Attributes
     ----------
     u_px, v_px : (N,) float64 block centres (column, row) [px].
-    slope_deg : (N,) float64 image-plane slope [deg] of the block's dominant Hough line (NaN: none).
-    votes : (N,) int64 accumulator value of that line (eq 22's vote strength).
-    variance_deg2 : (N,) float64 error variance [deg^2].
+    slope_deg : (N,) float64 image-plane slope [deg] of the block (NaN: none, or gated).
+    votes : (N,) int64 the estimate's support: ``method="tensor"``: the block's ground pixels;
+        ``method="hough"``: the accumulator value of the dominant line (eq 22's vote strength).
+    variance_deg2 : (N,) float64 error variance [deg^2] (NaN where the slope is).
     field_deg : (H, W) float32 each block's slope painted over its masked pixels, NaN elsewhere.
     block_px : block side [px].
+    coherence : (N,) float64 the block structure tensor's coherence (``method="tensor"``; NaN for
+        ``"hough"``).
     """
 
     u_px: FloatArray
@@ -736,6 +949,42 @@ class SparseSlopes:
     variance_deg2: FloatArray
     field_deg: NDArray[np.float32]
     block_px: int
+    coherence: FloatArray
+
+
+def _empty_sparse(shape: tuple[int, int], block: int) -> SparseSlopes:
+    e = np.zeros(0)
+    return SparseSlopes(e, e.copy(), e.copy(), np.zeros(0, np.int64), e.copy(),
+                        np.full(shape, np.nan, np.float32), block, e.copy())
+
+
+def _block_tensor_slopes(
+    g: NDArray[np.uint8], m: NDArray[np.bool_], camera: CameraModel | None, up: FloatArray, block: int,
+    min_fill: float, stride: int, normalize: bool, floor: float, correct: bool, min_coherence: float,
+    max_slope_deg: float,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, NDArray[np.int64]]:
+    """Per-block structure tensor (the cells' tensors of :func:`_tensor_cells` summed over the block),
+    its orientation (eq 25), the perspective correction at the block centre and the gates.
+    Returns ``(u, v, slope_deg, coherence, ground pixel count)`` of the blocks with enough ground."""
+    h, w = g.shape
+    rows = np.flatnonzero(m.any(axis=1))
+    r0 = (int(rows[0]) // block) * block  # the block grid starts at the image origin
+    sums, count, _, _ = _tensor_cells(g, m, stride, r0, normalize, floor)
+    k = block // stride
+    nbi, nbj = (h - r0) // block, w // block
+    if nbi == 0 or nbj == 0:
+        z = np.zeros(0)
+        return z, z.copy(), z.copy(), z.copy(), np.zeros(0, np.int64)
+    bs = sums[: nbi * k, : nbj * k].reshape(nbi, k, nbj, k, 3).sum(axis=(1, 3))
+    bc = count[: nbi * k, : nbj * k].reshape(nbi, k, nbj, k).sum(axis=(1, 3))
+    full = bc >= min_fill * block * block
+    rad = 0.5 * (block - 1)
+    # (the kernel's variance is not used: the caller applies the sparse model to the block centres)
+    slope_b, coh_b, _, _ = _run_kernel(bs, full, [1], (), [0], 0.0, camera, up, block, r0, 0.4, correct,
+                                       min_coherence, max_slope_deg, DEFAULT_SPARSE_VARIANCE)
+    bi, bj = np.nonzero(full)
+    return (bj * block + rad, r0 + bi * block + rad, slope_b[bi, bj].astype(np.float64),
+            coh_b[bi, bj].astype(np.float64), bc[bi, bj].astype(np.int64))
 
 
 def sparse_slopes(
@@ -745,10 +994,16 @@ def sparse_slopes(
     camera: CameraModel | None = None,
     camera_orientation_wxyz: NDArray | None = None,
     block: int = 64,
+    method: str = "tensor",
     min_fill: float = 0.9,
     enhance: bool = True,
     clip_limit: float = 2.0,
     tiles: tuple[int, int] = (8, 8),
+    min_coherence: float = DEFAULT_SPARSE_MIN_COHERENCE,
+    max_slope_deg: float = DEFAULT_MAX_SLOPE_DEG,
+    normalize_cells: bool = True,
+    cell_floor: float = 0.03,
+    stride: int = 4,
     canny_low: float = 60.0,
     canny_high: float = 150.0,
     theta_step_deg: float = 2.0,
@@ -758,76 +1013,106 @@ def sparse_slopes(
     correct: bool = True,
     variance_model: SlopeVarianceModel = DEFAULT_SPARSE_VARIANCE,
 ) -> SparseSlopes:
-    """Sparse per-block slope from the dominant Hough line of the texture edges (thesis eqs 21-22).
+    """Sparse per-block slope: one estimate per ``block`` x ``block`` block (thesis 3.2.2).
 
-    The image is enhanced (CLAHE), edged (Canny) and cut into ``block`` x ``block`` blocks; in each block
-    whose ground fraction is at least ``min_fill``, the edges inside the block's inscribed disc (so that
-    every direction has the same chord length and the diagonals are not favoured) are Hough-transformed,
-    ``rho = u cos(theta) + v sin(theta)`` (eq 22), rho in 1 px bins. The block's line direction is either
-    the accumulator's single maximum (``peak="max"``, the thesis) or the theta whose accumulator column
-    has the most energy, ``sum_rho votes^2`` (``peak="energy"``: all collinear edge runs at that angle
-    count, not only the longest, which is far steadier on fine grain), refined by a parabola through the
-    neighbouring bins. The line normal ``theta`` is the dominant gradient direction, which the
-    perspective correction turns into a slope at the block centre.
+    The image is enhanced (CLAHE) and cut into blocks on a grid from the image origin; blocks whose
+    ground fraction is at least ``min_fill`` get one slope each, at the block centre, through the same
+    perspective correction as :func:`dense_slopes`. Two ways to find the block's texture orientation:
+
+    - ``method="tensor"`` (default): the block's structure tensor (eqs 23-24 summed over the block,
+      cells normalised as in :func:`dense_slopes`) and its orientation (eq 25), gated by coherence
+      and plausibility like the dense estimate. This replaces the thesis's Hough vote: on the
+      simulator frames it correlates with the truth at r 0.9-0.99 where the Hough peak gave 0.5-0.9
+      (docs/slope.md).
+    - ``method="hough"`` (the thesis, eqs 21-22): Canny edges inside the block's inscribed disc (so no
+      direction is favoured) are Hough-transformed, ``rho = u cos(theta) + v sin(theta)``, rho in
+      1 px bins. The block's line direction is either the accumulator's single maximum
+      (``peak="max"``, the thesis) or the theta whose accumulator column has the most energy,
+      ``sum_rho votes^2`` (``peak="energy"``), refined by a parabola through the neighbouring bins.
+      The line normal ``theta`` is the dominant gradient direction. No gates.
 
     Parameters
     ----------
-    image, mask, camera, camera_orientation_wxyz, enhance, clip_limit, tiles, correct :
-        as in :func:`dense_slopes`.
+    image, mask, camera, camera_orientation_wxyz, enhance, clip_limit, tiles, correct,
+    normalize_cells, cell_floor, max_slope_deg, stride :
+        as in :func:`dense_slopes` (``method="tensor"``; ``block`` must be a multiple of ``stride``).
     block : block side [px].
+    method : "tensor" or "hough" (above).
     min_fill : minimum ground fraction of a block.
-    canny_low, canny_high : Canny hysteresis thresholds.
+    min_coherence : coherence gate of ``method="tensor"`` (0 disables).
+    canny_low, canny_high : Canny hysteresis thresholds (``"hough"``).
     theta_step_deg : Hough angle resolution [deg] (rho resolution 1 px).
-    peak : "energy" or "max" (see above).
-    linear_votes : split each vote between the two nearest rho bins (otherwise the nearest bin). With
-        nearest-bin votes the energy favours the pixel grid's axes and diagonals (at a 1 deg theta step
-        the study frames' error std rose to 30 deg; at the default 2 deg, which misses 45 deg, it does
-        not matter, and on the simulator frames neither is better: docs/slope.md).
+    peak : "energy" or "max" (``"hough"``, above).
+    linear_votes : split each Hough vote between the two nearest rho bins (otherwise the nearest bin).
+        With nearest-bin votes the energy favours the pixel grid's axes and diagonals at a 1 deg theta
+        step; at the default 2 deg it does not matter (docs/slope.md).
+    camera_height_m : camera height for the flat-ground range of the variance model [m].
+    variance_model : maps the flat-ground range (and the coherence, ``"tensor"``) to a variance.
 
     Returns
     -------
     SparseSlopes
         Empty arrays (and an all-NaN field) when no block has enough ground.
+
+    Raises
+    ------
+    ValueError
+        On wrong image dtype/shape, mask shape, missing intrinsics, ``block`` < 8 or not a multiple of
+        ``stride``, an unknown ``method`` or ``peak``.
     """
     gray = _gray_u8(image)
     shape = gray.shape
-    m = _check_mask(mask, shape)
+    m = np.ascontiguousarray(_check_mask(mask, shape))
     _check_camera(camera, shape, correct)
     if block < 8:
         raise ValueError(f"block must be >= 8 px, got {block}")
-    up = up_in_optical(camera_orientation_wxyz)
-    g = _clahe(gray, clip_limit=clip_limit, tiles=tiles) if enhance else gray
-    # Canny on the rows from just above the ground down (the rest is masked out anyway)
-    rows = np.flatnonzero(m.any(axis=1))
-    edges = np.zeros(shape, np.uint8)
-    if rows.size:
-        r0 = max(int(rows[0]) - 4, 0)
-        edges[r0:] = cv2.Canny(np.ascontiguousarray(g[r0:]), canny_low, canny_high)
-    inner = cv2.erode(m.astype(np.uint8), np.ones((5, 5), np.uint8))
-    edges = cv2.bitwise_and(edges, edges, mask=inner)
-    rad = (block - 1) / 2.0
-    n_theta = max(8, int(round(180.0 / theta_step_deg)))
+    if method not in ("tensor", "hough"):
+        raise ValueError(f"method must be 'tensor' or 'hough', got {method!r}")
+    if method == "tensor" and (not 1 <= stride <= 32 or block % stride):
+        raise ValueError(f"block ({block}) must be a multiple of stride ({stride}, 1-32)")
     mode = {"max": 0, "energy": 1}.get(peak)
     if mode is None:
         raise ValueError(f"peak must be 'max' or 'energy', got {peak!r}")
-    u, v, phi, votes = _block_hough(edges, m, int(block), float(min_fill), n_theta, mode, bool(linear_votes))
-    if correct:
-        slope = slope_from_orientation(phi, u, v, camera=camera, up_optical=up) if u.size else u.copy()
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
+        return _empty_sparse(shape, int(block))
+    up = up_in_optical(camera_orientation_wxyz)
+    g = _enhanced(gray, int(rows[0]), enhance, clip_limit, tiles)
+    rad = (block - 1) / 2.0
+    if method == "tensor":
+        u, v, slope, coh, votes = _block_tensor_slopes(g, m, camera, up, int(block), float(min_fill),
+                                                       int(stride), normalize_cells, cell_floor, correct,
+                                                       min_coherence, max_slope_deg)
     else:
-        ang = -(phi + 0.5 * np.pi)
-        slope = np.degrees((ang + 0.5 * np.pi) % np.pi - 0.5 * np.pi)
+        # Canny on the rows from just above the ground down (the rest is masked out anyway)
+        edges = np.zeros(shape, np.uint8)
+        r0 = max(int(rows[0]) - 4, 0)
+        edges[r0:] = cv2.Canny(np.ascontiguousarray(g[r0:]), canny_low, canny_high)
+        inner = cv2.erode(m.view(np.uint8), np.ones((5, 5), np.uint8))
+        edges = cv2.bitwise_and(edges, edges, mask=inner)
+        n_theta = max(8, int(round(180.0 / theta_step_deg)))
+        u, v, phi, votes = _block_hough(edges, m, int(block), float(min_fill), n_theta, mode,
+                                        bool(linear_votes))
+        coh = np.full(u.shape, np.nan)
+        if correct:
+            slope = slope_from_orientation(phi, u, v, camera=camera, up_optical=up) if u.size else u.copy()
+        else:
+            ang = -(phi + 0.5 * np.pi)
+            slope = np.degrees((ang + 0.5 * np.pi) % np.pi - 0.5 * np.pi)
+    if u.size == 0:
+        return _empty_sparse(shape, int(block))
     field = np.full(shape, np.nan, np.float32)
     for k in range(u.size):
         i0, j0 = int(v[k] - rad), int(u[k] - rad)
         sub = field[i0 : i0 + block, j0 : j0 + block]
         sub[m[i0 : i0 + block, j0 : j0 + block]] = slope[k]
-    if camera is not None and u.size:
+    if camera is not None:
         x, y = (u - camera.cx_px) / camera.fx_px, (v - camera.cy_px) / camera.fy_px
         ray_up = x * up[0] + y * up[1] + up[2]
         with np.errstate(divide="ignore", invalid="ignore"):
             rng = np.where(ray_up < 0, camera_height_m * np.sqrt(x * x + y * y + 1.0) / -ray_up, np.nan)
     else:
         rng = np.full(u.shape, 5.0)
-    var = variance_model.variance_deg2(rng, np.ones_like(u)).astype(np.float64)
+    var = variance_model.variance_deg2(rng, np.where(np.isfinite(coh), coh, 1.0)).astype(np.float64)
     var[~np.isfinite(slope)] = np.nan
-    return SparseSlopes(u, v, slope, votes, var, field, block)
+    return SparseSlopes(u, v, slope, votes, var, field, int(block), coh)
