@@ -45,6 +45,12 @@ N_SLOPE_NODES = 14600
 N_STD_CELLS = 400
 
 
+#: Mean coefficients' prior (TerrainGP.mean_prior_std). The benchmark keeps the fixed least-squares plane
+#: (None) so that the cached exact reference (~330 s, 10.5 GB to rebuild) stays valid; the marginalised
+#: plane (TerrainGP's default) adds three right-hand sides and a 3 x 3 solve, O(M) per cell.
+MEAN_PRIOR_STD: tuple[float, float] | None = None
+
+
 def build_problem(seed: int = 0):
     """The full problem: (ElevationObs, SlopeObs, SquaredExponential, true terrain)."""
     from arcticnav.eval.terrain import LandmarkSynthesis, s_path, synthesise_observations
@@ -92,7 +98,8 @@ def job_scalable(repeats: int, save: str | None) -> dict:
     gp = None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        gp = TerrainGP(kernel, solver="scalable", domain=BOUNDS).fit(elevations=elev, slopes=slopes)
+        gp = TerrainGP(kernel, solver="scalable", domain=BOUNDS, mean_prior_std=MEAN_PRIOR_STD).fit(
+            elevations=elev, slopes=slopes)
         t1 = time.perf_counter()
         grid = gp.predict_grid(BOUNDS, RESOLUTION_M, return_std=True)
         t2 = time.perf_counter()
@@ -117,7 +124,7 @@ def job_exact(save: str) -> dict:
 
     elev, slopes, kernel, _ = build_problem()
     t0 = time.perf_counter()
-    gp = TerrainGP(kernel, solver="exact").fit(elevations=elev, slopes=slopes)
+    gp = TerrainGP(kernel, solver="exact", mean_prior_std=MEAN_PRIOR_STD).fit(elevations=elev, slopes=slopes)
     t1 = time.perf_counter()
     grid = gp.predict_grid(BOUNDS, RESOLUTION_M, return_std=False)
     t2 = time.perf_counter()

@@ -185,3 +185,188 @@ def load_yaml(path: str | Path, model: type[_Model] = SimConfig) -> _Model:
 def save_yaml(config: BaseModel, path: str | Path) -> None:
     """Write the resolved configuration (all defaults spelled out) as YAML."""
     Path(path).write_text(yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False))
+
+
+class FeatureConfig(_Model):
+    """Glacial feature front end (thesis 4.2): enhancement, detector, matching, essential-matrix RANSAC.
+
+    SURF (the thesis's detector) is patented and absent from the PyPI OpenCV wheels; the closest
+    free equivalents are SIFT and AKAZE. The corner detectors ``gftt`` (Shi-Tomasi) and ``harris``
+    have no descriptor of their own and are described by upright ORB (rBRIEF) descriptors; ``mser``
+    regions by upright SIFT descriptors (see ``vision/features.py``).
+
+    Default detector ``harris``: the most essential-matrix inliers per millisecond among the detectors
+    that give >= 100 inliers per frame pair on every simulated site (``arcticnav eval features``,
+    docs/features.md; ``gftt`` is a tie within timing noise, ``sift`` gives twice the inliers at ~10x
+    the time and is the scale-invariant choice for long landmark tracks).
+    """
+
+    detector: Literal["gftt", "harris", "sift", "orb", "akaze", "brisk", "mser"] = "harris"
+    max_features: int = Field(1000, ge=1, description="keep at most this many strongest features per frame")
+    clahe: bool = Field(True, description="contrast-limited adaptive histogram equalisation first (4.2.1)")
+    clahe_clip_limit: float = Field(2.0, gt=0, description="CLAHE clip limit (OpenCV units)")
+    clahe_tiles: int = Field(8, ge=1, description="CLAHE tiles per image side")
+    ratio: float = Field(0.8, gt=0, le=1, description="Lowe ratio test threshold (best / second best)")
+    mutual: bool = Field(False, description="also require mutual nearest neighbours")
+    ransac_threshold_px: float = Field(1.0, gt=0, description="essential-matrix RANSAC threshold [px]")
+
+
+class LocalizationConfig(_Model):
+    """GPS-fused FastSLAM particle filter with inverse-depth landmarks (thesis 4.3, Algorithms 1-2).
+
+    Noise terms are 1-sigma. Motion noise follows eqs 35-38: white noise on the odometry (or commanded)
+    speed and yaw rate, plus a small per-step diffusion of position and attitude (the thesis's Lambda).
+    """
+
+    particles: int = Field(100, ge=1, description="number of pose particles N")
+    motion_source: Literal["odometry", "commands"] = Field(
+        "odometry", description="wheel odometry increments, or commanded (v, w) when no odometry arrives"
+    )
+    sigma_v_mps: float = Field(0.03, ge=0, description="speed noise sigma_v (eq 37) [m/s]")
+    sigma_v_frac: float = Field(0.03, ge=0, description="speed noise proportional to the speed [fraction]")
+    sigma_w_radps: float = Field(0.02, ge=0, description="yaw-rate noise sigma_w (eq 37) [rad/s]")
+    sigma_position_m: float = Field(0.003, ge=0, description="per-step position diffusion (Lambda) [m]")
+    sigma_attitude_rad: float = Field(
+        0.008, ge=0, description="per-step roll/pitch diffusion about the body x, y axes (Lambda) [rad]"
+    )
+    odometry_scale_sigma_frac: float = Field(
+        0.03, ge=0, description="prior spread of a per-particle odometry scale factor (beyond the thesis)"
+    )
+    odometry_scale_walk_frac: float = Field(
+        0.0005, ge=0, description="per-step random walk of the odometry scale factor [fraction]"
+    )
+    drift_sigma_m_per_sqrt_m: float = Field(
+        0.1, ge=0, description="random-walk drift of the frame that vision cannot see (translation of the "
+        "particles with their maps): sigma after d metres driven is this * sqrt(d) [m/sqrt(m)]",
+    )
+    drift_sigma_min_m: float = Field(0.0005, ge=0, description="translation drift per frame at least [m]")
+    drift_yaw_sigma_rad_per_sqrt_m: float = Field(
+        0.01, ge=0, description="random-walk heading drift of that frame: sigma after d metres is this * "
+        "sqrt(d) [rad/sqrt(m)]",
+    )
+    sigma_w_frac: float = Field(
+        0.1, ge=0, description="yaw-rate noise proportional to the yaw rate (skid-steer slip) [fraction]"
+    )
+    pixel_sigma_px: float = Field(1.5, gt=0, description="feature measurement noise R (eq 47) [px]")
+    vision_weight_exponent: float = Field(
+        1.0, ge=0, le=1, description="tempering of the visual association likelihoods (1: thesis)"
+    )
+    vision_min_ess_frac: float | None = Field(
+        0.5, gt=0, le=1, description="temper the visual weights so they lower the ESS by this factor at most "
+        "(None: no tempering)"
+    )
+    base_above_ground_m: float = Field(
+        0.16, ge=0, description="height of base_link above the local ground plane (eq 44) [m]"
+    )
+    rho_sigma_frac: float = Field(0.5, gt=0, description="initial inverse-depth sigma / rho (eq 44 prior)")
+    rho_far_sigma_per_m: float = Field(
+        0.02, gt=0, description="initial inverse-depth sigma of landmarks at infinity (rho = 0) [1/m]"
+    )
+    max_init_range_m: float = Field(
+        60.0, gt=0, description="ground-plane intersections farther than this start at rho = 0 [m]"
+    )
+    gate_sigma: float = Field(3.0, gt=0, description="association gate on the predicted measurement [sigma]")
+    gate_candidates: int = Field(4, ge=1, description="descriptor-nearest features tried per landmark")
+    max_descriptor_distance: float | None = Field(
+        None, gt=0, description="reject matches farther than this in descriptor space; None: 0.6 of "
+        "the descriptor scale (L2 of unit SIFT: 300; Hamming: 80)",
+    )
+    p_new: float = Field(0.05, gt=0, le=1, description="association probability of a new landmark")
+    p_missing: float = Field(0.05, gt=0, le=1, description="probability of a landmark not observed")
+    ess_threshold_frac: float = Field(0.5, gt=0, le=1, description="resample when ESS < this * N")
+    cull_distance_m: float = Field(3.0, ge=0, description="culling plane behind the camera, alpha [m]")
+    max_landmarks: int = Field(500, ge=1, description="active landmark slots per particle")
+    max_new_landmarks: int = Field(40, ge=0, description="new landmarks per frame at most")
+    miss_limit: int = Field(4, ge=1, description="drop a landmark after this many misses in view in a row")
+    min_observations_export: int = Field(2, ge=1, description="observations a landmark needs to be exported")
+    gps_sigma_rated_m: float = Field(10.0, gt=0, description="rated GPS accuracy sigma_GPS (eq 50) [m]")
+    gps_fusion: Literal["eskf", "weight"] = Field(
+        "eskf", description="weight: thesis eqs 48-50 on every particle; eskf: an error-state Kalman filter "
+        "of the frame drift shared by all particles (beyond the thesis, see localization/gps.py)",
+    )
+    gps_error_model: Literal["white", "markov"] = Field(
+        "white", description="receiver error model of the eskf: white, or a Gauss-Markov bias state"
+    )
+    gps_markov_tau_s: float = Field(120.0, gt=0, description="Gauss-Markov correlation time (markov) [s]")
+    gps_white_sigma_m: float = Field(0.5, gt=0, description="white part of the receiver error (markov) [m]")
+    gps_weight_exponent: float = Field(
+        1.0, ge=0, le=1, description="tempering of the GPS weight (< 1 for time-correlated GPS errors)"
+    )
+    initial_yaw_deg: float | None = Field(
+        None, description="prior heading (ENU, counter-clockwise from east) [deg]; None: from GPS vs odometry"
+    )
+    initial_yaw_sigma_deg: float = Field(5.0, gt=0, description="sigma of a given heading prior [deg]")
+    initial_roll_pitch_sigma_deg: float = Field(
+        1.0, ge=0, description="spread of the initial roll and pitch around the accelerometer's [deg]"
+    )
+    init_yaw_max_sigma_deg: float = Field(
+        4.0, gt=0, description="start once the GPS-vs-odometry heading fit is this certain [deg]"
+    )
+    init_max_frames: int = Field(1500, ge=1, description="start with the best heading fit after this many frames")
+    initial_position_enu_m: tuple[float, float, float] | None = Field(
+        None, description="prior start position of base_link, world ENU [m]; None: from the GPS fit"
+    )
+    initial_position_sigma_m: float | None = Field(
+        None, gt=0, description="initial position spread [m]; None: from the GPS fit's covariance"
+    )
+    accelerometer: bool = Field(True, description="weight roll and pitch by the gravity direction")
+    accel_sigma_mps2: float = Field(
+        0.1, gt=0, description="scale of the accelerometer residual in the gravity weighting [m/s^2]"
+    )
+    accelerometer_proposal: bool = Field(
+        True, description="sample roll/pitch from their posterior given the accelerometer (else only weight)"
+    )
+    accel_dof: float | None = Field(
+        4.0, gt=0, description="Student-t degrees of freedom of the gravity weighting (None: Gaussian)"
+    )
+    accel_reject_mps2: float = Field(
+        1.5, gt=0, description="skip the gravity weighting when | |f| - g | exceeds this [m/s^2]"
+    )
+    features: FeatureConfig = FeatureConfig(max_features=300)
+
+
+class MappingConfig(_Model):
+    """Gaussian-process terrain map (thesis chapter 5; ``arcticnav.mapping``, docs/terrain.md).
+
+    Kernel: one SE term (eq 51: ``variance_m2``, ``lengthscale_m`` = sqrt(gamma)), or a sum given as
+    ``kernel_terms`` [(variance_m2, lengthscale_m), ...]. The mean (a plane by default) is marginalised
+    with the prior std ``mean_prior_std`` = (offset [m], gradient [m/m]) about its least-squares fit.
+    ``TerrainGP.from_config`` and ``arcticnav.mapping.build.build_map`` read this model.
+    """
+
+    variance_m2: float = Field(10.0, gt=0, description="SE signal variance alpha (eq 51) [m^2]")
+    lengthscale_m: float = Field(17.75, gt=0, description="SE length scale l = sqrt(gamma) (eq 51) [m]")
+    kernel_terms: list[tuple[float, float]] | None = Field(
+        None, description="sum kernel: (variance_m2, lengthscale_m) per SE term; overrides the two above"
+    )
+    optimize: bool = Field(False, description="fit variances, length scales, noise scales by eq 75 first")
+    mean: Literal["plane", "constant", "zero"] = Field("plane", description="mean surface")
+    mean_prior_std: tuple[float, float] | None = Field(
+        (100.0, 0.5), description="prior std of the mean's (offset [m], gradient [m/m]); None: fixed mean"
+    )
+    solver: Literal["exact", "scalable"] = Field("scalable", description="dense Cholesky or reduced-rank")
+    elevation_noise_scale: float = Field(1.0, gt=0, description="multiplier of the elevation variances")
+    slope_noise_scale: float = Field(1.0, gt=0, description="multiplier of the slope variances")
+    jitter: float = Field(1e-8, ge=0, description="relative diagonal jitter (exact solver)")
+    basis_factor: float = Field(
+        4.5, gt=0, description="reduced-rank basis size rule: M per axis >= basis_factor * 2 L / (pi l)"
+    )
+    margin_lengthscales: float = Field(2.5, ge=0, description="basis box margin beyond the map [length scales]")
+    max_basis: int = Field(6400, ge=16, description="largest basis (M_x * M_y) before the tiled solver is needed")
+    resolution_m: float = Field(1.0, gt=0, description="map cell size [m]")
+    landmark_max_sigma_m: float = Field(5.0, gt=0, description="keep landmarks with 1-sigma ellipsoid within [m]")
+    landmark_min_init_range_m: float = Field(
+        20.0, ge=0, description="keep landmarks initialised farther than this from the rover [m]"
+    )
+    slope_grid_spacing_m: float = Field(5.0, gt=0, description="slope observations averaged on this grid [m]")
+    slope_grid_radius_m: float = Field(2.5, gt=0, description="averaging radius around each grid node [m]")
+    slope_error_correlation: float = Field(
+        0.0, ge=0, le=1, description="correlation of slope-sample errors at one node (0: independent)"
+    )
+    tiled: bool = Field(False, description="tiled solver on dask.distributed (maps past one machine)")
+    tile_m: float = Field(500.0, gt=0, description="tile core side [m]")
+    tile_overlap_m: float | None = Field(None, ge=0, description="blend zone per side [m]; None: 3 x longest l")
+    tile_halo_m: float | None = Field(None, ge=0, description="extra data margin [m]; None: 3 x longest l")
+    scheduler: str | None = Field(None, description="dask scheduler address; None: a LocalCluster")
+    n_workers: int = Field(2, ge=1, description="LocalCluster worker processes (one thread each)")
+    worker_memory_limit: str = Field("4GiB", description="LocalCluster memory limit per worker")

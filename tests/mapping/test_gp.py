@@ -142,9 +142,35 @@ class SolverContract:
         np.testing.assert_allclose(m, z, atol=0.02)
         assert np.all(s < 0.05)
         far_m, far_s = gp.predict(np.array([[5000.0, 5000.0]]))
-        assert far_s[0] == pytest.approx(math.sqrt(KERNEL.variance), rel=1e-3)
         off, grad, ref = gp.mean_surface
         assert far_m[0] == pytest.approx(off + (np.array([5000.0, 5000.0]) - ref) @ grad, abs=1e-6)
+        # far out the std is the prior's plus the extrapolated plane's, growing with distance
+        mid_s = gp.predict(np.array([[1000.0, 1000.0]]))[1]
+        assert math.sqrt(KERNEL.variance) < mid_s[0] < far_s[0]
+        fixed = self.gp(domain=(0, 100, 0, 100), mean_prior_std=None).fit(elevations=ElevationObs(xy, z, 1e-4))
+        assert fixed.predict(np.array([[5000.0, 5000.0]]))[1][0] == pytest.approx(math.sqrt(KERNEL.variance),
+                                                                                 rel=1e-3)
+
+    def test_marginalised_plane_matches_generalised_least_squares(self):
+        """A noisy plane and a negligible GP term: the map is the Bayesian linear regression of the plane."""
+        rng = np.random.default_rng(5)
+        xy = rng.uniform(0, 100, (80, 2))
+        sigma = 0.5
+        z = 3.0 + 0.2 * xy[:, 0] - 0.1 * xy[:, 1] + rng.normal(0, sigma, 80)
+        prior = (10.0, 0.3)
+        gp = TerrainGP(SquaredExponential(1e-6, 25.0), solver=self.solver, domain=(0, 100, 0, 100),
+                       mean_prior_std=prior).fit(elevations=ElevationObs(xy, z, sigma**2))
+        off, grad, ref = gp.mean_surface
+        h = np.column_stack([np.ones(80), xy - ref])
+        b_inv = np.diag(1.0 / np.array([prior[0], prior[1], prior[1]]) ** 2)
+        cov = np.linalg.inv(b_inv + h.T @ h / sigma**2)
+        wls = np.linalg.lstsq(h, z, rcond=None)[0]  # the prior's centre
+        coef = wls + cov @ (h.T @ (z - h @ wls) / sigma**2)
+        np.testing.assert_allclose([off, *grad], coef, rtol=1e-4, atol=1e-6)
+        q = np.array([[50.0, 50.0], [400.0, -300.0], [2000.0, 1500.0]])
+        hq = np.column_stack([np.ones(3), q - ref])
+        expect = np.sqrt(np.einsum("ij,jk,ik->i", hq, cov, hq) + 1e-6)
+        np.testing.assert_allclose(gp.predict(q)[1], expect, rtol=2e-3)
 
     def test_directional_slopes_equal_partial_derivatives(self, small_problem):
         elev, slopes, query = small_problem

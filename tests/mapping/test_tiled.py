@@ -49,7 +49,9 @@ def test_tile_without_data_is_the_prior():
 def test_tiled_map_matches_a_single_gp():
     distributed = pytest.importorskip("distributed")
     elev, slopes = _problem()
-    whole = TerrainGP(KERNEL, solver="scalable", domain=BOUNDS).fit(elevations=elev, slopes=slopes)
+    # the tiles share one fixed least-squares plane: compare with a single GP whose plane is fixed too
+    whole = TerrainGP(KERNEL, solver="scalable", domain=BOUNDS, mean_prior_std=None).fit(elevations=elev,
+                                                                                       slopes=slopes)
     ref = whole.predict_grid(BOUNDS, 4.0)
     with distributed.Client(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=None) as client:
         grid, info = tiled_map(elev, slopes, BOUNDS, 4.0, kernel=KERNEL, tile_m=150.0, client=client)

@@ -12,6 +12,11 @@ an S-shaped switchback traverse:
   view, with 2.3 deg angle noise, averaged on a 5 m grid within 2.5 m of each node
   (:func:`arcticnav.mapping.observations.grid_slopes`).
 
+The GP's kernel is a short SE term fitted by eq 75 plus, by default, a regional SE term held fixed at
+values read from terrain other than the mapped site (:func:`regional_prior`); the mean plane is
+marginalised (``TerrainGP.mean_prior_std``), so its uncertainty is part of the std that the
+coverage figures score.
+
 This module does file I/O and plotting (it is ``eval/``); the mapping core does neither.
 """
 
@@ -241,16 +246,97 @@ class TerrainEvalConfig:
     resolution_m: float = 2.0
     solver: str = "scalable"
     optimize: bool = True
-    #: initial SE terms (variance [m^2], length scale [m]); two terms = short + long scale (a sum kernel)
-    kernel_terms: tuple[tuple[float, float], ...] = ((10.0, math.sqrt(315.0)), (100.0, 200.0))
-    #: per term: hold its length scale (a regional term one traverse cannot pin down; variance still fitted)
-    fixed_lengthscales: tuple[bool, ...] | None = (False, True)
+    #: initial SE terms (variance [m^2], length scale [m]), fitted by eq 75
+    kernel_terms: tuple[tuple[float, float], ...] = ((10.0, 30.0),)
+    #: per term: hold its length scale
+    fixed_lengthscales: tuple[bool, ...] | None = None
+    #: add a regional SE term set from other terrain of the same kind (:func:`regional_prior`), held fixed
+    regional_prior: bool = True
+    #: mean surface of the GP ("plane": the issue's default; "constant" extrapolates no trend)
+    mean: str = "plane"
+    #: prior std of the mean plane's (offset [m], gradient [m/m]), marginalised; None: a fixed plane
+    mean_prior_std: tuple[float, float] | None = (100.0, 0.5)
+    fit_max_iter: int = 40
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     selection: LandmarkSelection = field(default_factory=LandmarkSelection)
     max_basis: int = 9000
     sweep: bool = True
     figures: bool = True
+
+
+def regional_prior(
+    terrain: TrueTerrain | list[TrueTerrain],
+    centres_xy_m: FloatArray,
+    *,
+    window_m: float = 600.0,
+    cell_m: float = 10.0,
+    lags_m: tuple[float, float] = (60.0, 300.0),
+    lengthscales_m: FloatArray | None = None,
+) -> dict:
+    """A regional SE term (variance, length scale) from terrain *other than* the mapped site.
+
+    One traverse that spans less than a regional length scale cannot estimate that term's variance
+    (its marginal-likelihood estimate swings by orders of magnitude, and a large one makes the regional
+    term extrapolate curvature hundreds of metres out). So it is set, like a prior, from terrain of the
+    same kind: a regional DEM around the site (real glaciers), or another procedural site of the same
+    preset (simulation). In each ``window_m`` window the least-squares plane is removed (the map
+    marginalises its own plane) and the median over windows of the residual's semivariogram along x and y
+    is taken (windows differ by orders of magnitude: a valley wall beside the glacier); the SE
+    variogram ``v (1 - exp(-h^2 / (2 l^2)))`` is fitted on lags in ``lags_m``.
+
+    Returns
+    -------
+    dict
+        ``variance_m2``, ``lengthscale_m``, ``n_windows``, ``residual_std_m`` (mean over windows).
+    """
+    half = 0.5 * window_m
+    ax = np.arange(-half + 0.5 * cell_m, half, cell_m)
+    gx, gy = np.meshgrid(ax, ax)
+    a = np.column_stack([np.ones(gx.size), gx.ravel(), gy.ravel()])
+    kmax = int(lags_m[1] // cell_m)
+    gammas, resid_var = [], []
+    terrains = terrain if isinstance(terrain, (list, tuple)) else [terrain]
+    for t in terrains:
+        for cx, cy in np.asarray(centres_xy_m, dtype=np.float64).reshape(-1, 2):
+            z = np.asarray(t.elevation(gx + cx, gy + cy), dtype=np.float64)
+            r = (z.ravel() - a @ np.linalg.lstsq(a, z.ravel(), rcond=None)[0]).reshape(z.shape)
+            resid_var.append(float(r.var()))
+            gammas.append([0.25 * (np.mean((r[:, k:] - r[:, :-k]) ** 2) + np.mean((r[k:] - r[:-k]) ** 2))
+                           for k in range(1, kmax + 1)])
+    n = len(resid_var)
+    if n == 0:
+        raise ValueError("regional_prior needs at least one window centre")
+    # the median variogram: windows differ by orders of magnitude (a valley wall next to a glacier)
+    gamma = np.median(np.asarray(gammas), axis=0)
+    h = cell_m * np.arange(1, kmax + 1)
+    use = h >= lags_m[0]
+    best = (np.inf, 0.0, 0.0)
+    for l in (np.geomspace(20.0, 2000.0, 80) if lengthscales_m is None else np.asarray(lengthscales_m)):
+        b = 1.0 - np.exp(-0.5 * (h[use] / l) ** 2)
+        v = float(b @ gamma[use] / (b @ b))
+        sse = float(np.sum((v * b - gamma[use]) ** 2))
+        if sse < best[0]:
+            best = (sse, v, float(l))
+    return {"variance_m2": best[1], "lengthscale_m": best[2], "n_windows": n,
+            "residual_std_m": float(np.sqrt(np.mean(resid_var)))}
+
+
+def _training_terrain(cfg: TerrainEvalConfig) -> tuple[TrueTerrain | list[TrueTerrain], FloatArray, str]:
+    """Terrain to set the regional prior from, never the mapped site itself (see :func:`regional_prior`)."""
+    if cfg.dem_path:
+        from arcticnav.sim.terrain import load_dem
+
+        site = load_dem(cfg.dem_path, center_lat_deg=cfg.dem_center_lat_deg, center_lon_deg=cfg.dem_center_lon_deg,
+                        size_m=cfg.site_size_m, cell_m=1.0)
+        d = cfg.site_size_m
+        centres = np.array([(i * d, j * d) for i in (-1, 0, 1) for j in (-1, 0, 1) if (i, j) != (0, 0)])
+        return site.background, centres, f"regional DEM: the 8 site-sized windows around the site"
+    from arcticnav.sim.terrain import generate
+
+    seeds = [cfg.seed + 1000 + k for k in range(3)]
+    sites = [generate(cfg.preset, seed=s, size_m=cfg.site_size_m, cell_m=1.0).drivable for s in seeds]
+    return sites, np.zeros((1, 2)), f"3 other {cfg.preset} sites (seeds {seeds})"
 
 
 def _load_site(cfg: TerrainEvalConfig):
@@ -284,17 +370,24 @@ def _kernel_summary(kernel) -> list[dict]:
     return [{"variance_m2": p.variance, "lengthscale_m": p.lengthscale} for p in kernel.parts]
 
 
-def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None) -> tuple[TerrainGP, float]:
+def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None,
+            regional: dict | None = None) -> tuple[TerrainGP, float]:
     from arcticnav.mapping.hyperparameters import fit_hyperparameters
 
     t0 = time.perf_counter()
     kernel, se, sd = initial_kernel(cfg), 1.0, 1.0
+    fixed_l, fixed_v = cfg.fixed_lengthscales, None
+    if regional is not None:
+        kernel = kernel + SquaredExponential(regional["variance_m2"], regional["lengthscale_m"])
+        n = len(kernel.parts)
+        fixed_l = tuple(cfg.fixed_lengthscales or (False,) * (n - 1)) + (True,)
+        fixed_v = (False,) * (n - 1) + (True,)
     if cfg.optimize:
-        res = fit_hyperparameters(elev, slopes, kernel=kernel, solver=cfg.solver,
-                                  fixed_lengthscales=cfg.fixed_lengthscales)
+        res = fit_hyperparameters(elev, slopes, kernel=kernel, solver=cfg.solver, mean=cfg.mean,
+                                  fixed_lengthscales=fixed_l, fixed_variances=fixed_v, max_iter=cfg.fit_max_iter)
         kernel, se, sd = res.kernel, res.elevation_noise_scale, res.slope_noise_scale
-    gp = TerrainGP(kernel, solver=cfg.solver, domain=bounds, elevation_noise_scale=se, slope_noise_scale=sd,
-                   max_basis=cfg.max_basis)
+    gp = TerrainGP(kernel, mean=cfg.mean, solver=cfg.solver, domain=bounds, elevation_noise_scale=se,
+                   slope_noise_scale=sd, max_basis=cfg.max_basis, mean_prior_std=cfg.mean_prior_std)
     gp.fit(elevations=elev, slopes=slopes)
     return gp, time.perf_counter() - t0
 
@@ -345,14 +438,18 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
     site_mask = np.ones_like(truth, dtype=bool)
     rows: list[dict] = []
     maps: dict[float, dict[str, Any]] = {}
+    regional = None
+    if cfg.regional_prior:
+        train, centres, source = _training_terrain(cfg)
+        regional = {**regional_prior(train, centres, window_m=cfg.site_size_m), "source": source}
     for frac in cfg.fractions:
         elev = obs.elevations(frac, cfg.selection)
         slopes = obs.slopes(frac)
         mesh = TriMesh.from_observations(elev)
         hull_mask = mesh.contains(cells).reshape(truth.shape)
         tri = mesh.predict_grid(bounds, cfg.resolution_m)
-        gp_l, t_l = _fit_gp(cfg, bounds, elev, None)
-        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes)
+        gp_l, t_l = _fit_gp(cfg, bounds, elev, None, regional)
+        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes, regional)
         g_l = gp_l.predict_grid(bounds, cfg.resolution_m)
         g_ls = gp_ls.predict_grid(bounds, cfg.resolution_m)
         row = {"fraction": frac, "n_landmarks": len(elev), "n_slope_nodes": len(slopes),
@@ -365,6 +462,10 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                 "rms_site_m": _score(grid.mean, truth, site_mask),
                 "coverage_2std": float(np.mean(np.abs(err) <= 2.0 * grid.std)),
                 "coverage_2std_hull": float(np.mean(np.abs(err[hull_mask]) <= 2.0 * grid.std[hull_mask])),
+                "coverage_2std_outside_hull": float(np.mean(np.abs(err[~hull_mask]) <= 2.0 * grid.std[~hull_mask])),
+                "rms_outside_hull_m": _score(grid.mean, truth, ~hull_mask),
+                "median_std_hull_m": float(np.median(grid.std[hull_mask])),
+                "median_std_outside_hull_m": float(np.median(grid.std[~hull_mask])),
                 "kernel": _kernel_summary(gp.kernel_),
                 "elevation_noise_scale": gp.elevation_noise_scale_, "slope_noise_scale": gp.slope_noise_scale_,
                 "lml": gp.log_marginal_likelihood(), "fit_s": secs,
@@ -384,6 +485,9 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                                 max(max(r["gp_landmarks"]["coverage_2std"], r["gp_landmarks_slopes"]["coverage_2std"])
                                     for r in rows)],
     }
+    checks["coverage_2std_hull_range"] = [
+        min(min(r["gp_landmarks"]["coverage_2std_hull"], r["gp_landmarks_slopes"]["coverage_2std_hull"]) for r in rows),
+        max(max(r["gp_landmarks"]["coverage_2std_hull"], r["gp_landmarks_slopes"]["coverage_2std_hull"]) for r in rows)]
     checks["pass_slope_reduction_ge_20pct"] = bool(checks["slope_reduction_site_at_first"] >= 0.2)
     checks["pass_gp_hull_le_1p1_trimesh"] = bool(checks["gp_vs_trimesh_hull_ratio_max"] <= 1.1)
     checks["pass_coverage_0p9_0p99"] = bool(0.9 <= checks["coverage_2std_range"][0]
@@ -401,6 +505,8 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
         "site": {"name": getattr(terrain, "name", cfg.preset), "bounds_m": list(bounds),
                  "dem_path": cfg.dem_path, "truth_std_m": float(truth.std()),
                  "path_length_m": float(np.sum(np.hypot(*np.diff(path, axis=0).T)))},
+        "regional_prior": regional,
+        "mean_prior_std": cfg.mean_prior_std,
         "table7": rows,
         "checks": checks,
         "thesis_gamma_readings": readings,
@@ -654,6 +760,27 @@ def run_radar_eval(
     inside = mesh.contains(cells) & np.isfinite(dem.ravel())
     gm, gs = gp.predict(cells[inside])
     derr = gm - dem.ravel()[inside]
+    # the survey's z_dem and the DEM are two measurements of the surface: their difference at the survey
+    # points is part of the error against the DEM, so the DEM is scored with the predictive std
+    # (latent std plus the fitted observation noise), and by distance from the nearest training point
+    from scipy.spatial import cKDTree
+
+    pr, pc = rasterio.transform.rowcol(transform, xy[:, 0], xy[:, 1])
+    pr, pc = np.asarray(pr), np.asarray(pc)
+    on = (pr >= 0) & (pr < dem.shape[0]) & (pc >= 0) & (pc < dem.shape[1])
+    d_pts = z[on] - dem[pr[on], pc[on]]
+    d_pts = d_pts[np.isfinite(d_pts)]
+    noise_var = gp.elevation_noise_scale_ * elevation_std_m**2
+    gsp = np.sqrt(gs**2 + noise_var)
+    dist = cKDTree(xy[train]).query(cells[inside])[0]
+    by_distance = {}
+    for lo_d, hi_d in ((0.0, 50.0), (50.0, 200.0), (200.0, np.inf)):
+        sel = (dist >= lo_d) & (dist < hi_d)
+        if sel.any():
+            by_distance[f"{lo_d:.0f}-{hi_d:.0f}m"] = {
+                "cells_frac": float(sel.mean()), "rms_m": float(np.sqrt(np.mean(derr[sel] ** 2))),
+                "coverage_2std_predictive": float(np.mean(np.abs(derr[sel]) <= 2 * gsp[sel])),
+                "median_std_m": float(np.median(gs[sel]))}
     metrics = {
         "data": {"survey": str(survey_path), "dem": str(dem_path), "n_points": int(len(z)),
                  "n_train": int(train.sum()), "n_test": int(test.sum()), "block_m": block_m},
@@ -663,7 +790,11 @@ def run_radar_eval(
                "rms_heldout_in_hull_m": float(np.sqrt(np.mean(err[both] ** 2))) if both.any() else None,
                "coverage_2std_heldout": float(np.mean(np.abs(err) <= 2 * np.sqrt(s**2 + elevation_std_m**2))),
                "rms_dem_in_hull_m": float(np.sqrt(np.mean(derr**2))),
-               "coverage_2std_dem_in_hull": float(np.mean(np.abs(derr) <= 2 * gs))},
+               "coverage_2std_dem_in_hull": float(np.mean(np.abs(derr) <= 2 * gs)),
+               "coverage_2std_predictive_dem_in_hull": float(np.mean(np.abs(derr) <= 2 * gsp)),
+               "dem_in_hull_by_distance_to_track": by_distance},
+        "survey_minus_dem_at_points_m": {"mean": float(d_pts.mean()), "std": float(d_pts.std()),
+                                         "n": int(d_pts.size)},
         "trimesh": {"rms_heldout_in_hull_m": float(np.sqrt(np.mean((tri[both] - z[test][both]) ** 2)))
                     if both.any() else None, "heldout_in_hull_frac": float(both.mean())},
     }

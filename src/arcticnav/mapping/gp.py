@@ -520,6 +520,49 @@ class _Mean:
     def __call__(self, xy: FloatArray) -> FloatArray:
         return self.offset_m + (xy - self.ref_xy) @ self.gradient
 
+    @property
+    def n_coef(self) -> int:
+        """Number of mean coefficients: 3 (plane), 1 (constant) or 0 (zero)."""
+        return {"plane": 3, "constant": 1, "zero": 0}[self.kind]
+
+    def value_basis(self, xy: FloatArray) -> FloatArray:
+        """Mean basis functions at points, ``h(x) = (1, x - x0, y - y0)`` for a plane: (N, n_coef)."""
+        cols = [np.ones(xy.shape[0]), xy[:, 0] - self.ref_xy[0], xy[:, 1] - self.ref_xy[1]]
+        return np.column_stack(cols[: self.n_coef]) if self.n_coef else np.zeros((xy.shape[0], 0))
+
+    def slope_basis(self, u: FloatArray) -> FloatArray:
+        """Directional derivatives of the mean basis, ``u . grad h = (0, u_x, u_y)``: (N, n_coef)."""
+        cols = [np.zeros(u.shape[0]), u[:, 0], u[:, 1]]
+        return np.column_stack(cols[: self.n_coef]) if self.n_coef else np.zeros((u.shape[0], 0))
+
+
+@dataclass(frozen=True)
+class _MeanPrior:
+    """Gaussian prior ``N(beta_0, diag(var))`` on the mean coefficients, centred on the fitted mean.
+
+    Marginalising it (Rasmussen & Williams 2006, sec. 2.7, with a proper prior) adds the mean surface's
+    own uncertainty to the predictive variance: far from the data the std grows with the uncertainty
+    of the extrapolated plane instead of staying at ``sqrt(alpha)``. ``var`` is empty for a fixed mean.
+    """
+
+    var: FloatArray  # (p,) [m^2, (m/m)^2, (m/m)^2]
+
+    @property
+    def n(self) -> int:
+        return int(self.var.size)
+
+
+def _mean_prior(mean: _Mean, prior_std: tuple[float, float] | None) -> _MeanPrior:
+    if prior_std is None or mean.n_coef == 0:
+        return _MeanPrior(np.zeros(0))
+    offset_std, gradient_std = prior_std
+    return _MeanPrior(np.array([offset_std**2, gradient_std**2, gradient_std**2])[: mean.n_coef])
+
+
+def _mean_design(design: _Design, mean: _Mean) -> FloatArray:
+    """Mean basis at every observation row (elevations, then slopes): (n, n_coef)."""
+    return np.concatenate([mean.value_basis(design.xy_e), mean.slope_basis(design.u_d)])
+
 
 def _fit_mean(design: _Design, kind: str) -> _Mean:
     """Weighted least-squares mean fitted to the elevation observations (weights 1 / var).
@@ -637,8 +680,12 @@ def _back_solve(l: FloatArray, b: FloatArray, block: int = 1024) -> FloatArray:
 
 
 def _exact_covariance(design: _Design, kernel: Kernel, scale_e: float, scale_d: float,
-                      jitter: float, block: int = 1024) -> FloatArray:
-    """Lower triangle of the full noisy covariance (eq 62, blocks of eqs 51, 59-61), (n, n)."""
+                      jitter: float, block: int = 1024, hb: tuple[FloatArray, FloatArray] | None = None
+                      ) -> FloatArray:
+    """Lower triangle of the full noisy covariance (eq 62, blocks of eqs 51, 59-61), (n, n).
+
+    ``hb = (H (n, p), B (p,))`` adds the marginalised mean's covariance ``H diag(B) H^T``.
+    """
     n_e, n = design.n_e, design.n
     xy = np.concatenate([design.xy_e, design.xy_d])
     u = np.concatenate([np.zeros((n_e, 2)), design.u_d])
@@ -660,6 +707,8 @@ def _exact_covariance(design: _Design, kernel: Kernel, scale_e: float, scale_d: 
             parts.append((r0, r1, row))
         for r0, r1, row in parts:
             k[r0:r1, :i1] = row
+        if hb is not None and hb[1].size:
+            k[i0:i1, :i1] += (hb[0][i0:i1] * hb[1]) @ hb[0][:i1].T
     noise = np.concatenate([scale_e * design.var_e + jitter * kernel.variance,
                             scale_d * design.var_d + jitter * kernel.slope_variance])
     k[np.diag_indices(n)] += noise
@@ -675,6 +724,9 @@ class _ExactPosterior:
     alpha: FloatArray  # (n,) K^-1 (y - mu)
     lml: float
     jitter_used: float
+    prior: _MeanPrior
+    h_obs: FloatArray  # (n, p) mean basis at the observation rows
+    delta_beta: FloatArray  # (p,) posterior mean of the coefficients minus beta_0
 
 
 def _residuals(design: _Design, mean: _Mean) -> FloatArray:
@@ -684,11 +736,13 @@ def _residuals(design: _Design, mean: _Mean) -> FloatArray:
 
 
 def _exact_fit(design: _Design, kernel: Kernel, mean: _Mean, scale_e: float, scale_d: float,
-               jitter: float, block: int = 1024) -> _ExactPosterior:
+               jitter: float, block: int = 1024, prior: _MeanPrior | None = None) -> _ExactPosterior:
     y = _residuals(design, mean)
+    prior = prior if prior is not None else _MeanPrior(np.zeros(0))
+    h_obs = _mean_design(design, mean)[:, : prior.n]
     jit = jitter
     for _attempt in range(4):
-        k = _exact_covariance(design, kernel, scale_e, scale_d, jit, block)
+        k = _exact_covariance(design, kernel, scale_e, scale_d, jit, block, hb=(h_obs, prior.var))
         try:
             l = blocked_cholesky(k, block=block)
             break
@@ -702,7 +756,7 @@ def _exact_fit(design: _Design, kernel: Kernel, mean: _Mean, scale_e: float, sca
     alpha = _back_solve(l, w, block)
     logdet = 2.0 * float(np.sum(np.log(np.diag(l))))
     lml = -0.5 * float(w @ w) - 0.5 * logdet - 0.5 * design.n * math.log(2.0 * math.pi)  # eq 75
-    return _ExactPosterior(design, kernel, mean, l, alpha, lml, jit)
+    return _ExactPosterior(design, kernel, mean, l, alpha, lml, jit, prior, h_obs, prior.var * (h_obs.T @ alpha))
 
 
 def _cross_cov(post_kernel: Kernel, design: _Design, xq: FloatArray,
@@ -729,6 +783,8 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
     design, kernel = post.design, post.kernel
     q = xq.shape[0]
     mean = post.mean(xq)
+    h_q = post.mean.value_basis(xq)[:, : post.prior.n]
+    mean += h_q @ post.delta_beta  # the marginalised mean's share: h^T B H^T alpha
     std = np.empty(q) if return_std else None
     xy_obs = np.concatenate([design.xy_e, design.xy_d])
     radius = kernel.max_lengthscale * math.sqrt(2.0 * KERNEL_EXP_CLAMP)
@@ -744,8 +800,11 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
         if return_std:
             kq, idx = _cross_cov(kernel, design, pts)
             mean[sel_q] += kq @ post.alpha
+            hq = h_q[sel_q]
+            if post.prior.n:
+                kq += (hq * post.prior.var) @ post.h_obs.T
             v = _forward_solve(post.chol, kq.T)
-            var = kernel.variance - np.einsum("ij,ij->j", v, v)
+            var = kernel.variance + (hq**2) @ post.prior.var - np.einsum("ij,ij->j", v, v)
             std[sel_q] = np.sqrt(np.maximum(var, 0.0))
         else:
             if not near.any():
@@ -992,6 +1051,39 @@ def _hilbert_stats(basis: HilbertBasis, xy: FloatArray, u: FloatArray | None, y:
     return _HilbertStats(gram, rhs, yy, logdet, n)
 
 
+def _hilbert_project(basis: HilbertBasis, xy: FloatArray, u: FloatArray | None, cols: FloatArray,
+                     var: FloatArray, chunk: int = 4096) -> FloatArray:
+    """``Phi^T D^-1 Y`` for several right-hand sides ``Y`` (n, p) of value or derivative rows: (M, p).
+
+    Observations on a tensor grid use per-axis products; scattered ones build Phi in chunks.
+    """
+    m = basis.size
+    n, p = cols.shape
+    out = np.zeros((m, p))
+    if n == 0 or p == 0:
+        return out
+    w = 1.0 / var
+    ux, ix = _tensor_index(xy[:, 0])
+    uy, iy = _tensor_index(xy[:, 1])
+    if ux.size * uy.size <= 4 * n:
+        px, py = basis.phi(0, ux), basis.phi(1, uy)
+        if u is None:
+            pairs = [((px, py), w)]
+        else:
+            dx, dy = basis.phi(0, ux, derivative=True), basis.phi(1, uy, derivative=True)
+            pairs = [((dx, py), w * u[:, 0]), ((px, dy), w * u[:, 1])]
+        for (fa, fb), wk in pairs:
+            for k in range(p):
+                g = np.zeros((ux.size, uy.size))
+                np.add.at(g, (ix, iy), wk * cols[:, k])
+                out[:, k] += (fa.T @ g @ fb).ravel()
+        return out
+    for c0 in range(0, n, chunk):
+        h = _design_rows(basis, xy[c0:c0 + chunk], None if u is None else u[c0:c0 + chunk])
+        out += h.T @ (w[c0:c0 + chunk, None] * cols[c0:c0 + chunk])
+    return out
+
+
 def _design_rows(basis: HilbertBasis, xy: FloatArray, u: FloatArray | None,
                  row_scale: FloatArray | None = None) -> FloatArray:
     """Rows of Phi: basis values (``u is None``) or ``u . grad phi_j`` at points, (N, M).
@@ -1022,6 +1114,40 @@ class _HilbertPosterior:
     chol_f: FloatArray  # (M, M) Fortran, lower Cholesky of A
     weights: FloatArray  # (M,) posterior mean of w = S^1/2 A^-1 b
     lml: float
+    prior: _MeanPrior = field(default_factory=lambda: _MeanPrior(np.zeros(0)))
+    delta_beta: FloatArray = field(default_factory=lambda: np.zeros(0))  # (p,) coefficients minus beta_0
+    beta_cov: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))  # (p, p) their posterior cov
+    e_mat: FloatArray = field(default_factory=lambda: np.zeros((0, 0)))  # (M, p) C Phi^T D^-1 H
+
+
+def _hilbert_marginal_mean(post: _HilbertPosterior, q: FloatArray, hdh: FloatArray, hdy: FloatArray,
+                           rhs: FloatArray) -> _HilbertPosterior:
+    """Marginalise the mean coefficients' prior into a reduced-rank posterior (R&W 2006, eqs 2.41-2.42).
+
+    With ``K = Phi S Phi^T + D`` the GP's noisy covariance, ``Q = Phi^T D^-1 H`` (M, p),
+    ``C = S^1/2 A^-1 S^1/2`` and ``E = C Q``: ``H^T K^-1 H = H^T D^-1 H - Q^T E``,
+    ``H^T K^-1 y = H^T D^-1 y - E^T r``; the coefficients' posterior is ``N(beta_0 + Sigma g,
+    Sigma = (B^-1 + H^T K^-1 H)^-1)``, the weights' mean ``C (r - Q delta)``, and each prediction's
+    variance gains ``R^T Sigma R`` with ``R = h(x) - E^T phi(x)``. The likelihood becomes that of
+    ``K + H B H^T`` (matrix determinant lemma and Woodbury).
+    """
+    prior = post.prior
+    if prior.n == 0:
+        return post
+    sq = post.sqrt_s
+    e_mat = sq[:, None] * lapack.dpotrs(post.chol_f, sq[:, None] * q, lower=1)[0]
+    g_mat = hdh - q.T @ e_mat
+    g_vec = hdy - e_mat.T @ rhs
+    prec = g_mat + np.diag(1.0 / prior.var)
+    lp = np.linalg.cholesky(prec)
+    beta_cov = np.linalg.inv(prec)
+    beta_cov = 0.5 * (beta_cov + beta_cov.T)
+    delta = beta_cov @ g_vec
+    weights = sq * lapack.dpotrs(post.chol_f, sq * (rhs - q @ delta), lower=1)[0]
+    lml = (post.lml - 0.5 * float(np.sum(np.log(prior.var))) - float(np.sum(np.log(np.diag(lp))))
+           + 0.5 * float(g_vec @ delta))
+    return _HilbertPosterior(post.basis, post.kernel, post.mean, sq, post.chol_f, weights, lml, prior, delta,
+                             beta_cov, e_mat)
 
 
 def _hilbert_solve(stats_e: _HilbertStats, stats_d: _HilbertStats, basis: HilbertBasis,
@@ -1069,7 +1195,12 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
     """Mean and latent std at scattered points. Outside the box: the prior (mean surface, sqrt(alpha))."""
     basis, kernel = post.basis, post.kernel
     mean = post.mean(xq)
+    p = post.prior.n
+    hm = post.mean.value_basis(xq)[:, :p]
+    mean += hm @ post.delta_beta
     var = np.full(xq.shape[0], kernel.variance) if return_std else None
+    if return_std and p:
+        var += np.einsum("ij,jk,ik->i", hm, post.beta_cov, hm)
     inside = np.flatnonzero(basis.contains(xq))
     if return_std and cov_w is None:
         cov_w = _hilbert_covariance_of_weights(post)
@@ -1081,6 +1212,9 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
             # posterior variance of the truncated model plus the prior variance of the truncated terms
             posterior = np.einsum("ij,ij->i", h @ cov_w, h)
             var[idx] = posterior + truncation_variance(basis, kernel, xq[idx, 0], xq[idx, 1])
+            if p:
+                r = hm[idx] - h @ post.e_mat
+                var[idx] += np.einsum("ij,jk,ik->i", r, post.beta_cov, r)
     std = None if var is None else np.sqrt(np.maximum(var, 0.0))
     return mean, std
 
@@ -1091,7 +1225,10 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
     basis, kernel = post.basis, post.kernel
     mx, my = basis.n_basis
     xx, yy = np.meshgrid(x, y)
-    mean = post.mean(np.column_stack([xx.ravel(), yy.ravel()])).reshape(y.size, x.size)
+    cells = np.column_stack([xx.ravel(), yy.ravel()])
+    p = post.prior.n
+    hm = post.mean.value_basis(cells)[:, :p]  # (ny * nx, p)
+    mean = (post.mean(cells) + hm @ post.delta_beta).reshape(y.size, x.size)
     px, py = basis.phi(0, x), basis.phi(1, y)  # (nx, mx), (ny, my)
     wmat = post.weights.reshape(mx, my)
     mean += (px @ wmat @ py.T).T
@@ -1104,13 +1241,19 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
         qy = (py[:, :, None] * py[:, None, :]).reshape(y.size, my * my)
         posterior = ((qx @ c4) @ qy.T).T  # (ny, nx)
         var = posterior + truncation_variance(basis, kernel, x, y, grid=True)
+        if p:
+            # R = h(x) - E^T phi(x): per coefficient a per-axis product on the grid
+            r = hm.reshape(y.size, x.size, p).copy()
+            for k in range(p):
+                r[:, :, k] -= (px @ post.e_mat[:, k].reshape(mx, my) @ py.T).T
+            var += np.einsum("ijk,kl,ijl->ij", r, post.beta_cov, r)
         std = np.sqrt(np.maximum(var, 0.0))
-    outside = ~basis.contains(np.column_stack([xx.ravel(), yy.ravel()])).reshape(y.size, x.size)
+    outside = ~basis.contains(cells).reshape(y.size, x.size)
     if outside.any():
-        prior_mean = post.mean(np.column_stack([xx[outside], yy[outside]]))
-        mean[outside] = prior_mean
+        ho = hm.reshape(y.size, x.size, p)[outside]
+        mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta
         if std is not None:
-            std[outside] = math.sqrt(kernel.variance)
+            std[outside] = np.sqrt(kernel.variance + np.einsum("ij,jk,ik->i", ho, post.beta_cov, ho))
     return mean, std
 
 
@@ -1186,6 +1329,11 @@ class TerrainGP:
         Outside the box (domain or data, plus the margin) the scalable map is the prior.
     basis_factor, margin_lengthscales, max_basis :
         Scalable solver basis (see :meth:`HilbertBasis.for_region`).
+    mean_prior_std : (offset_std_m, gradient_std) or None
+        Prior std of the mean's coefficients about their weighted least-squares fit: offset [m] and each
+        gradient component [m/m]. The coefficients are marginalised (both solvers), so the posterior mean
+        surface is the generalised-least-squares one and its uncertainty (growing with the distance from
+        the data) is part of the predictive std. None: the fitted mean is held fixed and certain.
 
     Notes
     -----
@@ -1204,6 +1352,7 @@ class TerrainGP:
     basis_factor: float = 4.5
     margin_lengthscales: float = 2.5
     max_basis: int = 6400
+    mean_prior_std: tuple[float, float] | None = (100.0, 0.5)
 
     def __post_init__(self) -> None:
         if not isinstance(self.kernel, (SquaredExponential, SumKernel)):
@@ -1216,6 +1365,12 @@ class TerrainGP:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"TerrainGP.{name} must be > 0, got {v!r}")
+        if self.mean_prior_std is not None:
+            mp = tuple(float(v) for v in self.mean_prior_std)
+            if len(mp) != 2 or not all(math.isfinite(v) and v > 0 for v in mp):
+                raise ValueError(f"mean_prior_std must be (offset_std_m, gradient_std) > 0 or None, got "
+                                 f"{self.mean_prior_std!r}")
+            self.mean_prior_std = mp  # type: ignore[assignment]
         if not (math.isfinite(self.jitter) and self.jitter >= 0):
             raise ValueError(f"TerrainGP.jitter must be >= 0, got {self.jitter!r}")
         if self.domain is not None:
@@ -1236,7 +1391,7 @@ class TerrainGP:
         Recognised fields (all optional): ``variance_m2``, ``lengthscale_m`` (or ``kernel_terms``: a list of
         ``(variance_m2, lengthscale_m)`` pairs for a sum kernel), ``mean``, ``solver``,
         ``elevation_noise_scale``, ``slope_noise_scale``, ``jitter``, ``domain_m`` (xmin, xmax, ymin, ymax),
-        ``basis_factor``, ``margin_lengthscales``, ``max_basis``. The intended home of these fields is a
+        ``basis_factor``, ``margin_lengthscales``, ``max_basis``, ``mean_prior_std``. The intended home of these fields is a
         ``MappingConfig`` model in :mod:`arcticnav.config`.
         """
         get = cfg.get if isinstance(cfg, dict) else (lambda k, d=None: getattr(cfg, k, d))
@@ -1251,7 +1406,8 @@ class TerrainGP:
                    slope_noise_scale=float(get("slope_noise_scale", 1.0)), jitter=float(get("jitter", 1e-8)),
                    domain=get("domain_m"), basis_factor=float(get("basis_factor", 4.5)),
                    margin_lengthscales=float(get("margin_lengthscales", 2.5)),
-                   max_basis=int(get("max_basis", 6400)))
+                   max_basis=int(get("max_basis", 6400)),
+                   mean_prior_std=get("mean_prior_std", (100.0, 0.5)))
 
     # -- fitting ------------------------------------------------------------------------------------
 
@@ -1298,16 +1454,29 @@ class TerrainGP:
 
     def _solve(self, design: _Design, kernel: Kernel, se: float, sd: float):
         mean = _fit_mean(design, self.mean)
+        prior = _mean_prior(mean, self.mean_prior_std)
         if self.solver == "exact":
-            return _exact_fit(design, kernel, mean, se, sd, self.jitter)
+            return _exact_fit(design, kernel, mean, se, sd, self.jitter, prior=prior)
         basis = HilbertBasis.for_region(self._region(design), kernel.min_lengthscale,
                                         basis_factor=self.basis_factor, max_basis=self.max_basis,
                                         margin_m=basis_margin_m(kernel, self.margin_lengthscales))
         y = _residuals(design, mean)
-        stats_e = _hilbert_stats(basis, design.xy_e, None, y[: design.n_e], design.var_e)
-        stats_d = _hilbert_stats(basis, design.xy_d, design.u_d, y[design.n_e:], design.var_d)
+        n_e = design.n_e
+        stats_e = _hilbert_stats(basis, design.xy_e, None, y[:n_e], design.var_e)
+        stats_d = _hilbert_stats(basis, design.xy_d, design.u_d, y[n_e:], design.var_d)
         sqrt_s, chol, beta, lml = _hilbert_solve(stats_e, stats_d, basis, kernel, se, sd)
-        return _HilbertPosterior(basis, kernel, mean, sqrt_s, chol, sqrt_s * beta, lml)
+        post = _HilbertPosterior(basis, kernel, mean, sqrt_s, chol, sqrt_s * beta, lml, prior)
+        if prior.n == 0:
+            return post
+        h = _mean_design(design, mean)[:, : prior.n]
+        ve, vd = se * design.var_e, sd * design.var_d
+        q = (_hilbert_project(basis, design.xy_e, None, h[:n_e], ve)
+             + _hilbert_project(basis, design.xy_d, design.u_d, h[n_e:], vd))
+        dinv = np.concatenate([1.0 / ve, 1.0 / vd])
+        hdh = (h * dinv[:, None]).T @ h
+        hdy = (h * dinv[:, None]).T @ y
+        rhs = stats_e.rhs / se + stats_d.rhs / sd
+        return _hilbert_marginal_mean(post, q, hdh, hdy, rhs)
 
     # -- queries ------------------------------------------------------------------------------------
 
@@ -1382,9 +1551,12 @@ class TerrainGP:
 
     @property
     def mean_surface(self) -> tuple[float, FloatArray, FloatArray]:
-        """Fitted mean ``(offset [m], gradient (2,) [m/m], reference xy (2,) [m])``."""
-        m = self._require_fit().mean
-        return m.offset_m, m.gradient.copy(), m.ref_xy.copy()
+        """Posterior mean surface ``(offset [m], gradient (2,) [m/m], reference xy (2,) [m])``."""
+        post = self._require_fit()
+        m = post.mean
+        coef = np.concatenate([[m.offset_m], m.gradient])
+        coef[: post.delta_beta.size] += post.delta_beta
+        return float(coef[0]), coef[1:].copy(), m.ref_xy.copy()
 
     @property
     def n_basis(self) -> int | None:

@@ -2,7 +2,8 @@
 
 The free parameters are the SE variance alpha, the length scale l (eq 51) and two noise scales that
 multiply the given elevation and slope variances (eq 62). The mean surface is fitted to the elevations
-once and held fixed (it does not depend on these parameters).
+once and held fixed during the fit (it does not depend on these parameters); the map built with the
+fitted values then marginalises the mean's coefficients (``TerrainGP.mean_prior_std``).
 
 Reading of the thesis's gamma: eq 51 puts ``Gamma = diag(1/gamma)`` on the *squared* distance, so gamma =
 315 is l = sqrt(315) = 17.7 m (the reading used by default, :meth:`SquaredExponential.from_thesis`); read
@@ -181,6 +182,7 @@ def fit_hyperparameters(
     slope_noise_scale: float = 1.0,
     fit_noise: bool = True,
     fixed_lengthscales: tuple[bool, ...] | None = None,
+    fixed_variances: tuple[bool, ...] | None = None,
     lengthscale_bounds_m: tuple[float, float] = (1.0, 5000.0),
     variance_bounds_m2: tuple[float, float] = (1e-4, 1e7),
     noise_scale_bounds: tuple[float, float] = (1e-3, 1e3),
@@ -208,6 +210,9 @@ def fit_hyperparameters(
     fixed_lengthscales : tuple of bool, optional
         Per kernel term: keep its length scale at the start value (e.g. a long regional term that the
         data along one traverse cannot pin down; its variance is still fitted).
+    fixed_variances : tuple of bool, optional
+        Per kernel term: keep its variance at the start value (a term set from prior knowledge, e.g. a
+        regional term from a regional DEM: :func:`arcticnav.eval.terrain.regional_prior`).
     lengthscale_bounds_m, variance_bounds_m2, noise_scale_bounds : (low, high)
         Search box (per term).
     basis_factor, margin_lengthscales :
@@ -239,6 +244,10 @@ def fit_hyperparameters(
         if len(fixed_lengthscales) != n_parts:
             raise ValueError(f"fixed_lengthscales needs one flag per kernel term ({n_parts}), got {len(fixed_lengthscales)}")
         free[l_idx[np.asarray(fixed_lengthscales, dtype=bool)]] = False
+    if fixed_variances is not None:
+        if len(fixed_variances) != n_parts:
+            raise ValueError(f"fixed_variances needs one flag per kernel term ({n_parts}), got {len(fixed_variances)}")
+        free[(l_idx - 1)[np.asarray(fixed_variances, dtype=bool)]] = False
 
     def result(x: FloatArray, lml: float, n_eval: int, success: bool, message: str) -> HyperparameterFit:
         return HyperparameterFit(_kernel_from(x, n_parts), math.exp(x[-2]), math.exp(x[-1]), lml, n_eval,

@@ -1,0 +1,77 @@
+"""Observation files for ``arcticnav map``: CSV and Parquet round trips and clear errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arcticnav.io.observations import (
+    ELEVATION_COLUMNS,
+    SLOPE_COLUMNS,
+    read_columns,
+    read_elevations,
+    read_slopes,
+    write_columns,
+)
+
+pytest.importorskip("pyarrow")
+
+
+def _elevation_columns(rng: np.random.Generator, n: int = 50) -> dict:
+    return {"x_m": rng.uniform(-100, 100, n), "y_m": rng.uniform(-100, 100, n), "z_m": rng.normal(0, 5, n),
+            "var_m2": rng.uniform(0.1, 1.0, n)}
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_elevations_round_trip(tmp_path, suffix):
+    cols = _elevation_columns(np.random.default_rng(0))
+    path = write_columns(tmp_path / f"elev{suffix}", cols)
+    obs = read_elevations(path)
+    np.testing.assert_array_equal(obs.xy[:, 0], cols["x_m"])
+    np.testing.assert_array_equal(obs.z, cols["z_m"])
+    np.testing.assert_array_equal(obs.var, cols["var_m2"])
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".pq"])
+def test_slopes_round_trip(tmp_path, suffix):
+    rng = np.random.default_rng(1)
+    cols = {"x_m": rng.uniform(0, 10, 20), "y_m": rng.uniform(0, 10, 20), "dzdx": rng.normal(0, 0.1, 20),
+            "dzdy": rng.normal(0, 0.1, 20), "var": np.full(20, 1e-3), "extra": np.arange(20.0)}
+    obs = read_slopes(write_columns(tmp_path / f"s{suffix}", cols))
+    np.testing.assert_array_equal(obs.dzdxy, np.column_stack([cols["dzdx"], cols["dzdy"]]))
+
+
+def test_parquet_with_integer_columns_reads_as_float(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({"x_m": [1, 2, 3], "y_m": [0, 0, 1], "z_m": [5, 6, 7], "var_m2": [1, 1, 1]}),
+                   tmp_path / "i.parquet")
+    c = read_columns(tmp_path / "i.parquet", ELEVATION_COLUMNS)
+    assert c["z_m"].dtype == np.float64 and list(c["z_m"]) == [5.0, 6.0, 7.0]
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_missing_column_is_named(tmp_path, suffix):
+    cols = _elevation_columns(np.random.default_rng(2))
+    del cols["var_m2"]
+    path = write_columns(tmp_path / f"e{suffix}", cols)
+    with pytest.raises(ValueError, match="var_m2"):
+        read_columns(path, ELEVATION_COLUMNS)
+
+
+def test_bad_files_give_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="not found"):
+        read_columns(tmp_path / "none.parquet", SLOPE_COLUMNS)
+    (tmp_path / "junk.parquet").write_text("not parquet")
+    with pytest.raises(ValueError, match="Parquet"):
+        read_columns(tmp_path / "junk.parquet", SLOPE_COLUMNS)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({"x_m": [0.0], "y_m": [0.0], "z_m": [None], "var_m2": [1.0]}), tmp_path / "n.parquet")
+    with pytest.raises(ValueError, match="NaN"):
+        read_elevations(tmp_path / "n.parquet")
+    pq.write_table(pa.table({"x_m": ["a"], "y_m": [0.0], "z_m": [1.0], "var_m2": [1.0]}), tmp_path / "s.parquet")
+    with pytest.raises(ValueError, match="not numeric"):
+        read_columns(tmp_path / "s.parquet", ELEVATION_COLUMNS)
