@@ -167,3 +167,37 @@ def test_map_command_rejects_bad_observation_files(tmp_path):
     args = ["map", "--out", str(tmp_path / "m.tif"), "--bounds", "0", "10", "0", "10", "--origin-lat", "58",
             "--origin-lon", "-134", "--elevations", str(tmp_path / "elev.csv")]
     _one_error_line(RUNNER.invoke(app, args), "z_m")
+
+
+@pytest.fixture(scope="module")
+def short_traverse(tmp_path_factory):
+    out = tmp_path_factory.mktemp("loc") / "traverse"
+    result = _record("--world", "hummocky", "--weather", "overcast", "--duration", "8", "--path", "straight",
+                     "--gps-model", "white", "--out", str(out))
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_localize_writes_tum_landmarks_and_map(short_traverse, tmp_path):
+    from arcticnav.io import ground_truth
+    from arcticnav.io.trajectory import read_landmarks_csv, read_tum
+
+    out = tmp_path / "loc"
+    result = RUNNER.invoke(app, ["localize", str(short_traverse), "--out", str(out), "--particles", "20"])
+    assert result.exit_code == 0, result.output
+    est = read_tum(out / "trajectory.tum")
+    truth_xy = np.array([t.base_pose.position_m[:2] for t in ground_truth(short_traverse)])
+    assert len(est) == len(truth_xy)
+    assert np.all(np.isfinite(est.position_m)) and np.allclose(np.linalg.norm(est.orientation_wxyz, axis=1), 1.0, atol=1e-5)
+    # 8 s of 1 Hz white GPS at 10 m: the estimate must sit within the GPS error band of the truth
+    assert np.mean(np.linalg.norm(est.position_m[:, :2] - truth_xy, axis=1)) < 10.0
+    read_landmarks_csv(out / "landmarks.csv")
+    assert (out / "map.png").stat().st_size > 10_000
+
+
+def test_localize_rejects_bad_input(short_traverse, tmp_path):
+    _one_error_line(RUNNER.invoke(app, ["localize", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]))
+    _one_error_line(
+        RUNNER.invoke(app, ["localize", str(short_traverse), "--out", str(tmp_path / "o"), "--particles", "0"]),
+        "--particles",
+    )

@@ -236,6 +236,63 @@ def eval_terrain(
         typer.echo(f"wrote {out / 'metrics.json'}")
 
 
+@app.command()
+def localize(
+    ctx: typer.Context,
+    traverse: Annotated[Path, typer.Argument(help="recorded traverse (folder with traverse.yaml, or the bag)")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/localize"),
+    particles: Annotated[int | None, typer.Option(help="particles (default: the config's, 100)")] = None,
+    gps_sigma: Annotated[float | None, typer.Option(help="rated GPS sigma at HDOP 1 [m] (default: the traverse's)")] = None,
+    config_file: Annotated[Path | None, typer.Option("--config", help="LocalizationConfig YAML")] = None,
+    seed: Annotated[int, typer.Option(help="random seed of the particle filter")] = 0,
+) -> None:
+    """GPS-fused particle-filter SLAM (thesis ch. 4): trajectory.tum, landmarks.csv, map.png."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.localize_cli import run_localize_cli
+
+        with _progress("localize") as bar:
+            summary = run_localize_cli(traverse, out, particles=particles, gps_sigma_m=gps_sigma,
+                                       config_file=config_file, seed=seed, on_progress=bar)
+        typer.echo(f"wrote {out}/trajectory.tum ({summary['frames']} poses), landmarks.csv "
+                   f"({summary['landmarks']} landmarks), map.png")
+
+
+@eval_app.command("features")
+def eval_features(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/eval/features"),
+    frames: Annotated[int, typer.Option(help="frame pairs per site")] = 15,
+    seed: Annotated[int, typer.Option(help="simulation seed")] = 0,
+) -> None:
+    """Glacial features (thesis Tables 4 and 5, Figure 41): raw vs CLAHE, per detector."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.features import run_features_eval
+
+        if frames < 1:
+            raise ValueError(f"--frames must be >= 1, got {frames}")
+        with _progress("eval features") as bar:
+            run_features_eval(out, frames_per_site=frames, seed=seed, on_progress=lambda fraction, _msg: bar(fraction))
+        typer.echo(f"wrote {out / 'metrics.json'}")
+
+
+@eval_app.command("localization")
+def eval_localization(
+    ctx: typer.Context,
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/eval/localization"),
+    particles: Annotated[int, typer.Option(help="SLAM particles")] = 100,
+    quick: Annotated[bool, typer.Option(help="short traverses: a smoke run of a few minutes")] = False,
+    gps_model: Annotated[list[str] | None, typer.Option(help="white and/or markov (repeatable)")] = None,
+    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+) -> None:
+    """Localization (thesis Figures 43-47, Table 6): SLAM vs GPS only, dead reckoning and an EKF."""
+    with _domain_errors(ctx):
+        from arcticnav.eval.localization import run_localization_eval
+
+        run_localization_eval(out, particles=particles, quick=quick, seed=seed,
+                              gps_models=tuple(gps_model or ("white", "markov")), on_progress=typer.echo)
+        typer.echo(f"wrote {out / 'metrics.json'}")
+
+
 @app.command("map")
 def build_map(
     ctx: typer.Context,
@@ -243,37 +300,43 @@ def build_map(
     bounds: Annotated[tuple[float, float, float, float], typer.Option(help="xmin xmax ymin ymax [m]")],
     origin_lat: Annotated[float, typer.Option(help="geodetic origin of the world frame [deg]")],
     origin_lon: Annotated[float, typer.Option(help="geodetic origin of the world frame [deg]")],
-    elevations: Annotated[Path | None, typer.Option(help="CSV x_m,y_m,z_m,var_m2")] = None,
-    slopes: Annotated[Path | None, typer.Option(help="CSV x_m,y_m,dzdx,dzdy,var")] = None,
+    elevations: Annotated[Path | None, typer.Option(help="CSV or Parquet: x_m,y_m,z_m,var_m2")] = None,
+    slopes: Annotated[Path | None, typer.Option(help="CSV or Parquet: x_m,y_m,dzdx,dzdy,var")] = None,
     resolution: Annotated[float, typer.Option(help="cell size [m]")] = 1.0,
     lengthscale: Annotated[float, typer.Option(help="kernel length scale [m] (thesis: sqrt(315))")] = 17.7,
     variance: Annotated[float, typer.Option(help="kernel variance [m^2]")] = 10.0,
     optimize: Annotated[bool, typer.Option(help="fit the hyperparameters first (eq 75)")] = False,
     origin_alt: Annotated[float, typer.Option(help="altitude of world z = 0 [m]")] = 0.0,
+    tiled: Annotated[bool, typer.Option(help="tiled solver on dask.distributed (large maps)")] = False,
+    scheduler: Annotated[str | None, typer.Option(help="dask scheduler address (default: a LocalCluster)")] = None,
+    workers: Annotated[int, typer.Option(help="LocalCluster workers with --tiled")] = 2,
+    tile_m: Annotated[float, typer.Option(help="tile core side with --tiled [m]")] = 500.0,
+    config_file: Annotated[Path | None, typer.Option("--config", help="MappingConfig YAML (options override it)")] = None,
 ) -> None:
     """Gaussian-process terrain map (thesis ch. 5) from elevation and slope observation files."""
     with _domain_errors(ctx):
         import numpy as np
 
+        from arcticnav.config import MappingConfig, load_yaml
         from arcticnav.io.geotiff import write_map_tif
-        from arcticnav.io.observations import ELEVATION_COLUMNS, SLOPE_COLUMNS, read_columns
-        from arcticnav.mapping import ElevationObs, SlopeObs, SquaredExponential, TerrainGP
+        from arcticnav.io.observations import read_elevations, read_slopes
+        from arcticnav.mapping.build import build_map as build
         from arcticnav.types import GeodeticOrigin
 
         if elevations is None:
             raise ValueError("--elevations is required (the map's mean is fitted to elevation observations)")
-        e = read_columns(elevations, ELEVATION_COLUMNS)
-        obs = {"elevations": ElevationObs(np.column_stack([e["x_m"], e["y_m"]]), e["z_m"], e["var_m2"])}
-        if slopes is not None:
-            s = read_columns(slopes, SLOPE_COLUMNS)
-            obs["slopes"] = SlopeObs(
-                np.column_stack([s["x_m"], s["y_m"]]), np.column_stack([s["dzdx"], s["dzdy"]]), s["var"]
-            )
-        gp = TerrainGP(kernel=SquaredExponential(variance, lengthscale), solver="scalable", domain=bounds)
-        grid = gp.fit(**obs, optimize=optimize).predict_grid(bounds, resolution)
-        write_map_tif(out, grid.mean, grid.std, bounds=bounds, resolution_m=resolution,
+        base = load_yaml(config_file, MappingConfig) if config_file is not None else MappingConfig()
+        cfg = base.model_copy(update={
+            "variance_m2": variance, "lengthscale_m": lengthscale, "optimize": optimize, "resolution_m": resolution,
+            "tiled": tiled, "scheduler": scheduler, "n_workers": workers, "tile_m": tile_m,
+        })
+        cfg = MappingConfig.model_validate(cfg.model_dump())  # re-validate the overrides
+        grid, _info = build(read_elevations(elevations), read_slopes(slopes) if slopes is not None else None,
+                            bounds, config=cfg)
+        mean, std = np.asarray(grid.mean), np.asarray(grid.std)
+        write_map_tif(out, mean, std, bounds=bounds, resolution_m=resolution,
                       origin=GeodeticOrigin(origin_lat, origin_lon, origin_alt))
-        typer.echo(f"wrote {out} ({grid.mean.shape[1]} x {grid.mean.shape[0]} cells)")
+        typer.echo(f"wrote {out} ({mean.shape[1]} x {mean.shape[0]} cells)")
 
 
 def main() -> None:

@@ -236,12 +236,12 @@ class LocalizationConfig(_Model):
         0.0005, ge=0, description="per-step random walk of the odometry scale factor [fraction]"
     )
     drift_sigma_m_per_sqrt_m: float = Field(
-        0.1, ge=0, description="random-walk drift of the frame that vision cannot see (translation of the "
+        0.05, ge=0, description="random-walk drift of the frame that vision cannot see (translation of the "
         "particles with their maps): sigma after d metres driven is this * sqrt(d) [m/sqrt(m)]",
     )
     drift_sigma_min_m: float = Field(0.0005, ge=0, description="translation drift per frame at least [m]")
     drift_yaw_sigma_rad_per_sqrt_m: float = Field(
-        0.01, ge=0, description="random-walk heading drift of that frame: sigma after d metres is this * "
+        0.02, ge=0, description="random-walk heading drift of that frame: sigma after d metres is this * "
         "sqrt(d) [rad/sqrt(m)]",
     )
     sigma_w_frac: float = Field(
@@ -252,7 +252,7 @@ class LocalizationConfig(_Model):
         1.0, ge=0, le=1, description="tempering of the visual association likelihoods (1: thesis)"
     )
     vision_min_ess_frac: float | None = Field(
-        0.5, gt=0, le=1, description="temper the visual weights so they lower the ESS by this factor at most "
+        0.8, gt=0, le=1, description="temper the visual weights so they lower the ESS by this factor at most "
         "(None: no tempering)"
     )
     base_above_ground_m: float = Field(

@@ -1,0 +1,129 @@
+"""``arcticnav localize``: the feature front end and the particle filter on one recorded traverse.
+
+Reads only the sensors (never ``/truth``): writes ``trajectory.tum`` (timestamp tx ty tz qx qy qz qw, world
+ENU of the traverse), ``landmarks.csv`` (:mod:`arcticnav.io.trajectory`), ``map.png`` (estimate with 95 %
+ellipses, GPS fixes, landmarks coloured by height) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from arcticnav.config import LocalizationConfig, load_yaml
+from arcticnav.io.bag import open_traverse
+from arcticnav.io.trajectory import write_landmarks_csv, write_tum
+from arcticnav.types import LandmarkMap, Trajectory
+
+CHI2_2DOF_95 = 5.991
+
+
+def localization_config(config_file: Path | None, *, particles: int | None, gps_sigma_m: float | None,
+                        traverse_gps_sigma_m: float) -> LocalizationConfig:
+    """The filter's configuration: a YAML file (or the defaults), then the command-line overrides.
+
+    The rated GPS sigma comes from ``--gps-sigma``, else the file, else the traverse's own metadata
+    (``gps_sigma_rated_m``, recorded by the simulator or the logger), else the default 10 m.
+    """
+    base = load_yaml(config_file, LocalizationConfig) if config_file is not None else LocalizationConfig()
+    update: dict = {}
+    if particles is not None:
+        if particles < 1:
+            raise ValueError(f"--particles must be >= 1, got {particles}")
+        update["particles"] = particles
+    if gps_sigma_m is not None:
+        if not gps_sigma_m > 0:
+            raise ValueError(f"--gps-sigma must be positive, got {gps_sigma_m}")
+        update["gps_sigma_rated_m"] = gps_sigma_m
+    elif config_file is None and math.isfinite(traverse_gps_sigma_m) and traverse_gps_sigma_m > 0:
+        update["gps_sigma_rated_m"] = traverse_gps_sigma_m
+    return base.model_copy(update=update)
+
+
+def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmarks: LandmarkMap, *,
+               ellipse_every: int = 50, title: str = "") -> Path:
+    """Top-down map: the estimate with horizontal 95 % ellipses, the GPS fixes, landmarks by height."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Ellipse
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    if len(landmarks):
+        sc = ax.scatter(landmarks.position_m[:, 0], landmarks.position_m[:, 1], c=landmarks.position_m[:, 2],
+                        s=2, cmap="viridis", alpha=0.6, label=f"landmarks ({len(landmarks)})")
+        fig.colorbar(sc, ax=ax, shrink=0.7, label="landmark height z [m]")
+    if len(gps_xy_m):
+        ax.plot(gps_xy_m[:, 0], gps_xy_m[:, 1], ".", color="0.55", ms=3, label="GPS fixes")
+    ax.plot(trajectory.position_m[:, 0], trajectory.position_m[:, 1], "-", color="tab:red", lw=1.4,
+            label="estimate")
+    if trajectory.position_cov_m2 is not None:
+        for i in range(0, len(trajectory), max(1, ellipse_every)):
+            cov = trajectory.position_cov_m2[i, :2, :2]
+            if not np.all(np.isfinite(cov)):
+                continue
+            w, v = np.linalg.eigh(cov)
+            w = np.sqrt(CHI2_2DOF_95 * w.clip(min=0.0))
+            angle = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
+            ax.add_patch(Ellipse(trajectory.position_m[i, :2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
+                                 color="tab:red", lw=0.7))
+    ax.set_aspect("equal")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(title or "arcticnav localize: estimate, 95 % ellipses, GPS, landmarks")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | None = None,
+                     gps_sigma_m: float | None = None, config_file: Path | None = None, seed: int = 0,
+                     on_progress: Callable[[float], None] | None = None) -> dict:
+    """Localize one traverse and write the outputs; returns the summary written to ``summary.json``."""
+    from arcticnav.localization.particle_filter import localize
+
+    traverse = open_traverse(traverse_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    config = localization_config(config_file, particles=particles, gps_sigma_m=gps_sigma_m,
+                                 traverse_gps_sigma_m=traverse.gps_sigma_rated_m)
+    n = max(len(traverse), 1)
+    gps: list[np.ndarray] = []
+
+    def frames():
+        for frame in traverse:
+            gps.extend(f.position_enu_m[:2] for f in frame.gps if f.valid and np.all(np.isfinite(f.position_enu_m)))
+            yield frame
+
+    def progress(index: int) -> None:
+        if on_progress is not None:
+            on_progress(min(1.0, (index + 1) / n))
+
+    result = localize(frames(), config, rng=np.random.default_rng(seed), on_frame=progress)
+    write_tum(out / "trajectory.tum", result.trajectory)
+    write_landmarks_csv(out / "landmarks.csv", result.landmarks)
+    gps_xy = np.array(gps).reshape(-1, 2)
+    map_figure(out / "map.png", result.trajectory, gps_xy, result.landmarks,
+               title=f"{Path(traverse_path).name}: {config.particles} particles")
+    ms = np.asarray(result.diagnostics.get("ms_per_frame", []), dtype=float)
+    summary = {
+        "traverse": str(traverse_path),
+        "frames": len(result.trajectory),
+        "skipped_frames": traverse.skipped_frames,
+        "landmarks": len(result.landmarks),
+        "particles": config.particles,
+        "gps_sigma_rated_m": config.gps_sigma_rated_m,
+        "filter_ms_per_frame_median": float(np.median(ms)) if ms.size else None,
+        "initial_yaw_deg": float(np.degrees(result.diagnostics.get("initial_yaw_rad", float("nan")))),
+        "outputs": ["trajectory.tum", "landmarks.csv", "map.png", "summary.json"],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
