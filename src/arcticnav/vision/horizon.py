@@ -27,6 +27,10 @@ the normalisation constant ``alpha`` of eqs 12-13 is ``1 / (sqrt(3) * (p99 - p1)
 intensity, so the colour weights adapt to the contrast of the frame (white-out included) instead of to
 the full 0-255 range; the Gaussian kernel of eq 16 is unnormalised (peak 1).
 
+Speed (docs/roi.md "Timing"): the hot path uses bit-exact replacements of a few library calls
+(:func:`gaussian_blur_u8`, :func:`resize_area_u8`, :func:`percentile_int`, :func:`percentile_float`)
+and small numba kernels; they change no result.
+
 Everything here is pure: arrays in, new arrays out, no I/O.
 """
 
@@ -48,9 +52,13 @@ __all__ = [
     "HorizonResult",
     "candidate_weights",
     "extract_horizon",
+    "gaussian_blur_u8",
     "mask_from_rows",
+    "percentile_float",
+    "percentile_int",
     "predicted_horizon_rows",
     "refine_rows",
+    "resize_area_u8",
     "rows_from_mask",
     "seed_region_mask",
     "seed_statistics",
@@ -110,6 +118,11 @@ class HorizonResult:
     extras: dict = field(default_factory=dict)
 
 
+def _clip(values: NDArray, lo: float, hi: float) -> NDArray:
+    """``np.clip`` for NaN-free arrays as two ufunc calls (np.clip's Python wrapper costs ~10 us a call)."""
+    return np.minimum(np.maximum(values, lo), hi)
+
+
 # --------------------------------------------------------------------------------------------------
 # geometry helpers
 
@@ -149,8 +162,9 @@ def predicted_horizon_rows(
 def mask_from_rows(rows: NDArray[np.float64], height_px: int) -> NDArray[np.bool_]:
     """(H, W) bool mask, True at and below ``rows`` (first ground row per column, rounded)."""
     rows = np.asarray(rows, dtype=np.float64)
-    start = np.clip(np.ceil(rows - 0.5), 0, height_px).astype(np.int32)
-    return np.arange(height_px, dtype=np.int32)[:, None] >= start[None, :]
+    dtype = np.int16 if height_px < 2**15 else np.int32  # a narrower compare is a faster one
+    start = _clip(np.ceil(rows - 0.5), 0, height_px).astype(dtype)
+    return np.arange(height_px, dtype=dtype)[:, None] >= start[None, :]
 
 
 def rows_from_mask(mask: NDArray[np.bool_]) -> NDArray[np.float64]:
@@ -181,9 +195,11 @@ def seed_region_mask(
     rows = np.arange(h, dtype=np.float64)[:, None]
     cols = np.arange(w, dtype=np.float64)[None, :]
     top = h * (1.0 - height_frac)
-    t = np.clip((rows - top) / max(h * height_frac, 1e-9), 0.0, 1.0)  # 0 at the top edge, 1 at the bottom
+    t = _clip((rows - top) / max(h * height_frac, 1e-9), 0.0, 1.0)  # 0 at the top edge, 1 at the bottom
     half = 0.5 * w * (top_frac + (bottom_frac - top_frac) * t)
-    mask = (rows >= top) & (np.abs(cols - (w - 1) / 2.0) <= half)
+    inside = rows[:, 0] >= top  # a suffix of the rows: only those need the width test
+    mask = np.zeros((h, w), dtype=bool)
+    mask[inside] = np.abs(cols - (w - 1) / 2.0) <= half[inside]
     if not mask.any():
         mask[h - 1, w // 2] = True
     return mask
@@ -203,6 +219,177 @@ def seed_statistics(gray: NDArray[np.uint8], seed: NDArray[np.bool_]) -> dict[st
 
 
 # --------------------------------------------------------------------------------------------------
+# fast, bit-exact replacements of the library calls on HL's hot path (docs/roi.md "Timing")
+
+
+def _gaussian_kernel_fixed(sigma: float) -> NDArray[np.float32]:
+    """1-D Gaussian kernel of ``cv2.GaussianBlur`` on uint8 images, as integers summing to 256.
+
+    The size is OpenCV's for 8-bit images (``round(6 sigma + 1) | 1``); the normalised Gaussian is
+    rounded to 1/256 from the outside in, carrying each rounding error to the next tap, and the centre
+    tap takes what is left so that the taps sum to exactly 256 (the 8-bit fixed-point kernel of
+    OpenCV's bit-exact smoothing). Returned as float32 for :func:`cv2.sepFilter2D`.
+    """
+    n = round(6.0 * sigma + 1.0) | 1
+    x = np.arange(n, dtype=np.float64) - (n - 1) / 2.0
+    g = np.exp(-0.5 * x * x / (sigma * sigma))
+    g *= 256.0 / g.sum()
+    taps = np.zeros(n, np.int64)
+    err = 0.0
+    for i in range(n // 2):
+        v = float(g[i]) + err
+        q = round(v)  # half to even, as np.rint
+        err = v - q
+        taps[i] = taps[n - 1 - i] = q
+    taps[n // 2] = 256 - 2 * int(taps[: n // 2].sum())
+    return taps.astype(np.float32)
+
+
+def gaussian_blur_u8(image: NDArray[np.uint8], sigma_x: float, sigma_y: float) -> NDArray[np.uint8]:
+    """``cv2.GaussianBlur(image, (0, 0), sigma_x, sigma_y)`` of a 2-D uint8 image, bit for bit, ~4x faster.
+
+    OpenCV smooths 8-bit images in fixed point: integer taps summing to 256 per axis and one rounding
+    of the 16-fractional-bit sum at the end. That sum is an integer below 2**24, so float32
+    :func:`cv2.sepFilter2D` with the integer taps computes it exactly (same reflect-101 border); the
+    result is rounded half up. ``tests/vision/test_horizon.py`` checks the equality.
+    """
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"gaussian_blur_u8: expected a (H, W) uint8 image, got {image.dtype} {image.shape}")
+    if not (sigma_x > 0 and sigma_y > 0):
+        raise ValueError(f"gaussian_blur_u8: sigmas must be > 0, got {sigma_x}, {sigma_y}")
+    kx, ky = _gaussian_kernel_fixed(float(sigma_x)), _gaussian_kernel_fixed(float(sigma_y))
+    acc = cv2.sepFilter2D(image.astype(np.float32), cv2.CV_32F, kx, ky, borderType=cv2.BORDER_REFLECT_101)
+    acc *= np.float32(1.0 / 65536.0)
+    acc += np.float32(0.5)
+    return np.floor(acc, out=acc).astype(np.uint8)
+
+
+def _area_taps(n_in: int, n_out: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32], int]:
+    """Tap tables of an area (box) downscale of one axis from ``n_in`` to ``n_out`` pixels.
+
+    The axis is cut into ``g = gcd(n_in, n_out)`` blocks of ``p = n_in / g`` input and ``q = n_out / g``
+    output pixels; within a block, output ``o`` overlaps input ``i`` by an integer number of units
+    (an input pixel is ``q`` units, an output pixel ``p``). Returns per output pixel its first input
+    pixel, its tap count and its integer tap weights (padded with zeros; each row sums to ``p``), and
+    ``p``.
+    """
+    g = int(np.gcd(n_in, n_out))
+    p, q = n_in // g, n_out // g
+    i = np.arange(p)
+    o = np.arange(q)[:, None]
+    overlap = np.maximum(np.minimum((i + 1) * q, (o + 1) * p) - np.maximum(i * q, o * p), 0)  # (q, p)
+    nonzero = overlap > 0
+    first_blk = np.argmax(nonzero, axis=1)
+    count_blk = nonzero.sum(axis=1)
+    k = int(count_blk.max())
+    taps_blk = np.zeros((q, k), np.float32)
+    for o in range(q):  # q is small (3 for 640 -> 240)
+        taps_blk[o, : count_blk[o]] = overlap[o, first_blk[o]: first_blk[o] + count_blk[o]]
+    first = (np.arange(g)[:, None] * p + first_blk[None, :]).ravel()
+    return first, np.tile(count_blk, g), np.tile(taps_blk, (g, 1)), p
+
+
+@numba.njit(cache=True)
+def _area_kernel(image: NDArray[np.uint8], fy: NDArray[np.int64], cy: NDArray[np.int64], ty: NDArray[np.float32],
+                 fx: NDArray[np.int64], cx: NDArray[np.int64], tx: NDArray[np.float32], inv: float
+                 ) -> NDArray[np.uint8]:
+    """Separable weighted sums of :func:`_area_taps` (rows first), scaled by ``inv``, rounded half to even."""
+    w0 = image.shape[1]
+    h, w = fy.shape[0], fx.shape[0]
+    out = np.empty((h, w), np.uint8)
+    acc = np.empty(w0, np.float32)
+    scale = np.float32(inv)
+    for oy in range(h):
+        acc[:] = 0.0
+        for k in range(cy[oy]):
+            wk = ty[oy, k]
+            row = image[fy[oy] + k]
+            for x in range(w0):
+                acc[x] += wk * np.float32(row[x])
+        for ox in range(w):
+            x0 = fx[ox]
+            v = np.float32(0.0)
+            for k in range(cx[ox]):
+                v += tx[ox, k] * acc[x0 + k]
+            out[oy, ox] = np.uint8(np.rint(v * scale))
+    return out
+
+
+def resize_area_u8(image: NDArray[np.uint8], width_px: int, height_px: int) -> NDArray[np.uint8]:
+    """``cv2.resize(image, (width_px, height_px), interpolation=cv2.INTER_AREA)`` of a 2-D uint8 image.
+
+    Downscaling by a non-integer rational factor ``p / q`` per axis gives each output pixel integer
+    overlap weights summing to ``p`` (:func:`_area_taps`); the output is ``sum(w_x w_y I) / (p_x p_y)``
+    rounded half to even. When both ``p`` are powers of two (640 -> 240 and 480 -> 180: ``p = 8``)
+    OpenCV's float weights are exact dyadic fractions and all sums are exact in float32, so this
+    numba kernel (single-threaded, ~2x faster) returns OpenCV's result bit for bit (checked in the
+    tests). Other sizes, integer factors (OpenCV's fast path rounds half up) and upscaling go to
+    ``cv2.resize``.
+    """
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"resize_area_u8: expected a (H, W) uint8 image, got {image.dtype} {image.shape}")
+    h0, w0 = image.shape
+    w, h = int(width_px), int(height_px)
+    if w < 1 or h < 1:
+        raise ValueError(f"resize_area_u8: target size must be positive, got {w} x {h}")
+    px, qx = w0 // int(np.gcd(w0, w)), w // int(np.gcd(w0, w))
+    py, qy = h0 // int(np.gcd(h0, h)), h // int(np.gcd(h0, h))
+
+    def dyadic(n: int) -> bool:  # a power of two, and small enough that all sums are exact in float32
+        return 2 <= n <= 256 and n & (n - 1) == 0
+
+    if not (w < w0 and h < h0 and dyadic(px) and dyadic(py) and qx > 1 and qy > 1):
+        return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
+    fy, cy, ty, _ = _area_taps(h0, h)
+    fx, cx, tx, _ = _area_taps(w0, w)
+    return _area_kernel(np.ascontiguousarray(image), fy, cy, ty, fx, cx, tx, 1.0 / (px * py))
+
+
+def percentile_int(values: NDArray[np.integer], q: float | list[float]) -> float | list[float]:
+    """``np.percentile(values, q)`` (linear method) of non-negative integers, via a histogram.
+
+    Same order statistics and the same interpolation formula as NumPy, so the result is equal to the
+    last bit (checked in the tests), without sorting or partitioning: O(N + max value).
+    """
+    v = np.asarray(values).ravel()
+    if v.size == 0:
+        raise ValueError("percentile_int: empty input")
+    counts = np.bincount(v)
+    cum = np.cumsum(counts)
+    n = v.size
+    qs = [q] if np.isscalar(q) else list(q)
+    idx = [float(p) / 100.0 * (n - 1) for p in qs]
+    lows = [int(np.floor(i)) for i in idx]
+    ranks = lows + [min(lo + 1, n - 1) for lo in lows]
+    levels = np.searchsorted(cum, ranks, side="right").astype(np.float64).tolist()  # value at each rank
+    out = []
+    for i, lo, a, b in zip(idx, lows, levels[: len(qs)], levels[len(qs):]):
+        t = i - lo
+        d = b - a
+        out.append(b - d * (1.0 - t) if t >= 0.5 else a + d * t)
+    return out[0] if np.isscalar(q) else out
+
+
+def percentile_float(values: NDArray[np.floating], q: float) -> np.floating:
+    """``np.percentile(values, q)`` (linear method, scalar ``q``) of a NaN-free float array, via one
+    :func:`np.partition` without NumPy's general-purpose wrapper; equal to the last bit, same dtype
+    (NumPy interpolates in the array's precision with a Python-float weight; checked in the tests).
+    """
+    v = np.asarray(values).ravel()
+    if v.size == 0:
+        raise ValueError("percentile_float: empty input")
+    idx = (q / 100) * (v.size - 1)
+    lo = int(np.floor(idx))
+    hi = min(lo + 1, v.size - 1)
+    part = np.partition(v, [lo, hi] if hi != lo else lo)
+    a, b = part[lo], part[hi]
+    t = float(idx - lo)
+    d = b - a
+    f = v.dtype.type
+    return b - d * f(1.0 - t) if t >= 0.5 else a + d * f(t)
+
+
+# --------------------------------------------------------------------------------------------------
 # candidates and weights
 
 
@@ -216,36 +403,64 @@ def _candidate_segments(gray: NDArray[np.uint8], *, min_length_px: float, rdp_ep
     (long, near horizontal). Canny's high threshold is a percentile of the gradient magnitude, so the
     detector adapts to the frame's contrast (white-out included).
     """
-    blurred = cv2.GaussianBlur(gray, (0, 0), sigmaX=blur_sigma_px[0], sigmaY=blur_sigma_px[1])
+    blurred = gaussian_blur_u8(gray, blur_sigma_px[0], blur_sigma_px[1])
     dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0, ksize=3)
     dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1, ksize=3)
     mag = np.abs(dx[::3, ::3]).astype(np.int32) + np.abs(dy[::3, ::3])
-    high = max(float(np.percentile(mag, canny_percentile)), 8.0)
+    high = max(percentile_int(mag.ravel(), canny_percentile), 8.0)
     edges = cv2.Canny(dx, dy, 0.4 * high, high, L2gradient=False)
     contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
     polys = [cv2.approxPolyDP(c, rdp_epsilon_px, False) for c in contours if len(c) >= 2 * min_length_px]
     pieces = [p.reshape(-1, 2) for p in polys if len(p) >= 2]
     if not pieces:
         return np.zeros((0, 4))
-    starts = np.concatenate([p[:-1] for p in pieces]).astype(np.float64)
-    ends = np.concatenate([p[1:] for p in pieces]).astype(np.float64)
-    seg = np.hstack([starts, ends])
+    points = np.concatenate(pieces).astype(np.float64)
+    first_of_piece = np.zeros(len(points), dtype=bool)
+    first_of_piece[np.cumsum([0] + [len(p) for p in pieces[:-1]])] = True
+    last_of_piece = np.roll(first_of_piece, -1)
+    seg = np.hstack([points[~last_of_piece], points[~first_of_piece]])
     swap = seg[:, 0] > seg[:, 2]
     seg[swap] = seg[swap][:, [2, 3, 0, 1]]
     ddx, ddy = seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1]
     keep = (np.hypot(ddx, ddy) >= min_length_px) & (ddx >= 1.0) & (np.abs(ddy) <= max_slope * ddx)
     seg = seg[keep]
-    # findContours walks each thin edge out and back: drop the duplicates.
-    _, first = np.unique(np.round(seg).astype(np.int64), axis=0, return_index=True)
+    # findContours walks each thin edge out and back: drop the duplicates (integer corners; one int64
+    # key per segment orders like the rows, and a 1-D unique is much faster than ``axis=0``).
+    corners = np.round(seg).astype(np.int64)
+    base = int(max(gray.shape)) + 1
+    key = ((corners[:, 0] * base + corners[:, 1]) * base + corners[:, 2]) * base + corners[:, 3]
+    _, first = np.unique(key, return_index=True)
     return seg[np.sort(first)]
 
 
-def _quartiles(values: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(S, 3) quartiles of each row of (S, N) values (nearest rank on the sorted row)."""
-    s = np.sort(values, axis=1)
-    n = s.shape[1]
-    idx = np.clip(np.round(np.array([0.25, 0.5, 0.75]) * (n - 1)).astype(np.int64), 0, n - 1)
-    return s[:, idx]
+@numba.njit(cache=True)
+def _band_quartiles(gray: NDArray[np.uint8], xi: NDArray[np.int64], ys: NDArray[np.float64],
+                    offsets: NDArray[np.float64], sign: float, ranks: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Order statistics ``ranks`` of each segment's band of pixels (eqs 12-13), one segment at a time.
+
+    Segment ``i``'s band holds ``gray[clip(rint(ys[i, j] + sign * offsets[k])), xi[i, j]]`` for all
+    samples ``j`` and offsets ``k`` (rows rounded half to even and clipped like NumPy's
+    ``clip(round(.))``); returns (S, len(ranks)) of the sorted band at ``ranks`` (ascending, nearest
+    rank).
+    """
+    h = gray.shape[0]
+    s, n = xi.shape
+    m = offsets.shape[0]
+    out = np.empty((s, ranks.shape[0]), np.int64)
+    counts = np.zeros(256, np.int64)  # a histogram per band: uint8 order statistics without sorting
+    for i in range(s):
+        for j in range(n):
+            for k in range(m):
+                y = min(max(np.rint(ys[i, j] + sign * offsets[k]), 0.0), h - 1.0)
+                counts[gray[int(y), xi[i, j]]] += 1
+        level, below = 0, counts[0]  # below = number of band pixels <= level
+        for r in range(ranks.shape[0]):  # ranks ascending
+            while below <= ranks[r]:
+                level += 1
+                below += counts[level]
+            out[i, r] = level
+        counts[:] = 0
+    return out
 
 
 def candidate_weights(
@@ -287,7 +502,7 @@ def candidate_weights(
     t = np.linspace(0.0, 1.0, _SAMPLES_PER_SEGMENT)
     xs = x1[:, None] + (x2 - x1)[:, None] * t  # (S, n)
     ys = y1[:, None] + (y2 - y1)[:, None] * t
-    xi = np.clip(np.round(xs).astype(np.int64), 0, w - 1)
+    xi = _clip(np.round(xs).astype(np.int64), 0, w - 1)
     q_s = np.array([seed_stats["q1"], seed_stats["median"], seed_stats["q3"]])
 
     # eq 11: length relative to the image width.
@@ -295,19 +510,19 @@ def candidate_weights(
 
     # eqs 12-13: quartiles of small areas B below and U above the segment against Q_S.
     offsets = np.arange(2, 2 + band_px, dtype=np.float64)
-    def band(sign: float) -> NDArray[np.float64]:
-        yy = np.clip(np.round(ys[:, :, None] + sign * offsets), 0, h - 1).astype(np.int64)
-        return gray[yy, xi[:, :, None]].reshape(s, -1).astype(np.float64)
-    q_b = _quartiles(band(+1.0))
-    q_u = _quartiles(band(-1.0))
-    w_below = np.clip(1.0 - alpha * np.linalg.norm(q_b - q_s, axis=1), 0.0, 1.0)
-    w_above = np.clip(alpha * np.linalg.norm(q_u - q_s, axis=1), 0.0, 1.0)
+    n_band = xi.shape[1] * band_px
+    ranks = _clip(np.round(np.array([0.25, 0.5, 0.75]) * (n_band - 1)).astype(np.int64), 0, n_band - 1)
+    gray_c = np.ascontiguousarray(gray)
+    q_b = _band_quartiles(gray_c, xi, ys, offsets, 1.0, ranks).astype(np.float64)
+    q_u = _band_quartiles(gray_c, xi, ys, offsets, -1.0, ranks).astype(np.float64)
+    w_below = _clip(1.0 - alpha * np.linalg.norm(q_b - q_s, axis=1), 0.0, 1.0)
+    w_above = _clip(alpha * np.linalg.norm(q_u - q_s, axis=1), 0.0, 1.0)
 
     # eqs 14-15: share of seed-coloured pixels between the segment and the bottom of the image.
     a = (gray > seed_stats["q1"]) & (gray < seed_stats["q3"])
     column_a = np.zeros((h + 1, w), np.int32)  # column_a[y, x] = sum of A over rows < y
     np.cumsum(a, axis=0, dtype=np.int32, out=column_a[1:])
-    yi = np.clip(np.ceil(ys).astype(np.int64), 0, h - 1)
+    yi = _clip(np.ceil(ys).astype(np.int64), 0, h - 1)
     below_count = column_a[h][xi] - column_a[yi, xi]  # sum of A over rows >= y
     count = below_count.sum(axis=1)
     total = (h - yi).sum(axis=1)
@@ -343,7 +558,7 @@ def _grow(segments: NDArray[np.float64], weights_rel: NDArray[np.float64], start
     Returns pieces ``(x1, y1, x2, y2, inferred)``.
     """
     x, y = start
-    m = float(np.clip(slope, -max_slope, max_slope))
+    m = min(max(float(slope), -max_slope), max_slope)
     pieces: list[tuple[float, float, float, float, bool]] = []
     end = float(width - 1)
     x1, y1, x2, y2 = segments.T if len(segments) else (np.zeros(0),) * 4
@@ -369,7 +584,7 @@ def _grow(segments: NDArray[np.float64], weights_rel: NDArray[np.float64], start
                 fy = ay[best] + seg_m[best] * (fx - ax[best])
                 pieces.append((ax[best], ay[best], fx, fy, False))
                 x, y = fx, fy
-                m = float(np.clip(seg_m[best], -max_slope, max_slope))
+                m = min(max(float(seg_m[best]), -max_slope), max_slope)
                 continue
         pieces.append((x, y, end, y + m * (end - x), True))
         break
@@ -418,13 +633,11 @@ def _dp_path(score: NDArray[np.float32], max_step: int, step_cost: float) -> NDA
         for b in range(nb):
             best = -1e30
             arg = b
-            for d in range(-max_step, max_step + 1):
-                k = b + d
-                if 0 <= k < nb:
-                    v = acc[k, x - 1] - step_cost * abs(d)
-                    if v > best:
-                        best = v
-                        arg = k
+            for k in range(max(0, b - max_step), min(nb, b + max_step + 1)):  # ascending, as d = k - b
+                v = acc[k, x - 1] - step_cost * abs(k - b)
+                if v > best:
+                    best = v
+                    arg = k
             acc[b, x] = best + score[b, x]
             back[b, x] = arg
     path = np.empty(nw, np.int64)
@@ -460,8 +673,8 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     pad = _REFINE_PAD
     offs = np.arange(-radius_px - pad, radius_px + 4)  # d at offsets -R..R needs y-2..y+1; pad for the walk
     cols = np.arange(w)
-    yy = np.clip(base[None, :] + offs[:, None], 0, h - 1)
-    raw = gray[yy, cols[None, :]].astype(np.float32)  # (2R+pad+4, W)
+    yy = _clip(base[None, :] + offs[:, None], 0, h - 1)
+    raw = np.ascontiguousarray(gray).ravel().take(yy * w + cols[None, :]).astype(np.float32)  # (2R+pad+4, W)
     band = raw
     if smooth_px > 0:
         band = cv2.GaussianBlur(band, (0, 0), sigmaX=smooth_px, sigmaY=1e-3,
@@ -471,14 +684,14 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     polarity = cv2.blur(d.sum(axis=0, keepdims=True), (max(3, w // 16) | 1, 1),
                         borderType=cv2.BORDER_REPLICATE)[0]
     resp = np.maximum(d * np.sign(polarity)[None, :], 0.0)
-    scale = float(np.percentile(resp, 95)) if resp.size else 0.0
+    scale = float(percentile_float(resp, 95)) if resp.size else 0.0
     if scale <= 1e-6:
         return rows
     score = np.minimum(resp / scale, 1.0)
     score -= offset_cost * (np.abs(np.arange(-radius_px, radius_px + 1, dtype=np.float32)) / radius_px)[:, None]
     path = _dp_path(np.ascontiguousarray(score, dtype=np.float32), int(max_step), float(step_cost))
     k = path + pad  # band index of the first row below the steepest step
-    return np.clip(base + path - radius_px + _ramp_shift(raw, k, cols, walk_px=pad - 4), 0, h - 1
+    return _clip(base + path - radius_px + _ramp_shift(raw, k, cols, walk_px=pad - 4), 0, h - 1
                    ).astype(np.float64)
 
 
@@ -503,19 +716,24 @@ def _ramp_shift(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np
     columns than it fixed; the walk cut plateau/white-out's misclassified pixels from 0.24 % to 0.03 %
     on 12 frames). Returns the shift in rows.
     """
-    ref = raw[[k - walk_px - 3, k - walk_px - 2, k - walk_px - 1], cols]
+    nrow, ncol = raw.shape
+    pix = np.ascontiguousarray(raw).ravel()
+    at = k * ncol + cols  # flat index of raw[k[x], x]; a 1-D take is much faster than 2-D fancy indexing
+    def row(o: int) -> NDArray[np.float32]:  # raw[k + o, cols]
+        return pix.take(at + o * ncol)
+    ref = np.stack([row(-walk_px - 3), row(-walk_px - 2), row(-walk_px - 1)])
     a = ref.mean(axis=0)
-    g = 0.5 * (raw[k + 1, cols] + raw[np.minimum(k + 2, raw.shape[0] - 1), cols])
+    g = 0.5 * (row(1) + pix.take(np.minimum(k + 2, nrow - 1) * ncol + cols))
     step = g - a
     tol = departure * np.abs(step)
-    rows_ref = np.stack([k - walk_px - 3, k - walk_px - 2, k - walk_px - 1])
-    grain = np.abs(np.diff(raw[rows_ref, cols[None, :]], axis=1)).mean(axis=0)  # horizontal texture
+    sgn = np.sign(step)
+    grain = np.abs(np.diff(ref, axis=1)).mean(axis=0)  # horizontal texture
     grain = np.append(grain, grain[-1])
     # only where the background above is uniform (sky, fog), not a textured mountain face
     flat = (np.ptp(ref, axis=0) <= tol) & (grain <= texture * np.abs(step) + 1.0) & (step < 0)
-    above = np.stack([(raw[k - j, cols] - a) * np.sign(step) > tol for j in range(1, walk_px + 1)])
+    above = np.stack([(row(-j) - a) * sgn > tol for j in range(1, walk_px + 1)])
     up = np.cumprod(above, axis=0).sum(axis=0) * flat
-    down = ((raw[k, cols] - a) * np.sign(step) <= tol) & (up == 0) & flat
+    down = ((row(0) - a) * sgn <= tol) & (up == 0) & flat
     return down.astype(np.int64) - up
 
 
@@ -603,7 +821,7 @@ def extract_horizon(
     scale = min(1.0, work_width_px / w_full) if w_full > work_width_px else 1.0
     if scale < 1.0:
         w, h = max(1, int(round(w_full * scale))), max(1, int(round(h_full * scale)))
-        gray = cv2.resize(gray_full, (w, h), interpolation=cv2.INTER_AREA)
+        gray = resize_area_u8(gray_full, w, h)
     else:
         w, h, gray = w_full, h_full, gray_full
     sx, sy = w / w_full, h / h_full
@@ -642,7 +860,7 @@ def extract_horizon(
         segments = np.zeros((0, 4))
     # Step 3: weights.
     sub = gray[::2, ::2]
-    lo, hi = np.percentile(sub, [1.0, 99.0]) if sub.size else (0.0, 0.0)
+    lo, hi = percentile_int(sub, [1.0, 99.0]) if sub.size else (0.0, 0.0)
     alpha = 1.0 / (np.sqrt(3.0) * max(float(hi - lo), 8.0))
     weights = candidate_weights(
         gray, segments, seed_stats=stats, predicted_rows=pred, sigma_dist_px=max(sigma_dist_frac * h, 1.0),
@@ -667,7 +885,7 @@ def extract_horizon(
         if refine_px is None:
             refine_px = int(np.ceil(2.5 / min(sx, sy))) + 2
         if refine_px > 0:
-            rows = refine_rows(gray_full, np.clip(rows, 0.0, h_full - 1.0), radius_px=refine_px)
+            rows = refine_rows(gray_full, _clip(rows, 0.0, h_full - 1.0), radius_px=refine_px)
         degraded = False
     else:
         pieces = []
@@ -678,7 +896,7 @@ def extract_horizon(
         else:
             rows, reason = np.full(w_full, h_full / 2.0), reason + "; level-camera horizon"
         degraded = True
-    rows = np.clip(rows, 0.0, h_full - 1.0)
+    rows = _clip(rows, 0.0, h_full - 1.0)
     mask = mask_from_rows(rows, h_full)
 
     # Candidates in full-image coordinates (unflipped) for figures.
