@@ -283,12 +283,14 @@ def eval_localization(
     quick: Annotated[bool, typer.Option(help="short traverses: a smoke run of a few minutes")] = False,
     gps_model: Annotated[list[str] | None, typer.Option(help="white and/or markov (repeatable)")] = None,
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    resume: Annotated[bool, typer.Option(help="re-use the estimates saved in OUT by an earlier run")] = False,
+    cache: Annotated[Path, typer.Option(help="where the recorded traverses are cached")] = Path("out/loc_traverses"),
 ) -> None:
     """Localization (thesis Figures 43-47, Table 6): SLAM vs GPS only, dead reckoning and an EKF."""
     with _domain_errors(ctx):
         from arcticnav.eval.localization import run_localization_eval
 
-        run_localization_eval(out, particles=particles, quick=quick, seed=seed,
+        run_localization_eval(out, particles=particles, quick=quick, seed=seed, resume=resume, cache_dir=cache,
                               gps_models=tuple(gps_model or ("white", "markov")), on_progress=typer.echo)
         typer.echo(f"wrote {out / 'metrics.json'}")
 
