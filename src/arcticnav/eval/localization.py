@@ -509,6 +509,23 @@ def plot_pose_panels(path: Path, truth: Trajectory, estimates: dict[str, Traject
     return path
 
 
+def draw_ellipses_95(ax: Any, trajectory: Trajectory, *, every: int, colour: Any = None) -> None:
+    """Horizontal 95 % ellipses (chi-square 2 dof) of ``trajectory`` every ``every`` rows on ``ax``."""
+    from matplotlib.patches import Ellipse
+
+    if trajectory.position_cov_m2 is None:
+        return
+    for i in range(0, len(trajectory), max(1, every)):
+        cov = trajectory.position_cov_m2[i, :2, :2]
+        if not np.all(np.isfinite(cov)):
+            continue
+        w, v = np.linalg.eigh(cov)
+        w = np.sqrt(CHI2_2DOF_95 * w.clip(min=0.0))
+        angle = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
+        ax.add_patch(Ellipse(trajectory.position_m[i, :2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
+                             color=colour, lw=0.7, alpha=0.8))
+
+
 def plot_map(
     path: Path,
     truth: Trajectory,
@@ -523,7 +540,6 @@ def plot_map(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Ellipse
 
     fig, ax = plt.subplots(figsize=(8, 8))
     if len(gps_xy_m):
@@ -534,17 +550,8 @@ def plot_map(
             continue
         colour = _COLOURS.get(name)
         ax.plot(est.position_m[:, 0], est.position_m[:, 1], "-", lw=1.0, color=colour, label=name)
-        if est.position_cov_m2 is None or name == "dead_reckoning":
-            continue
-        for i in range(0, len(est), max(1, ellipse_every)):
-            cov = est.position_cov_m2[i, :2, :2]
-            if not np.all(np.isfinite(cov)):
-                continue
-            w, v = np.linalg.eigh(cov)
-            w = np.sqrt(CHI2_2DOF_95 * w.clip(min=0.0))
-            angle = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
-            ax.add_patch(Ellipse(est.position_m[i, :2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
-                                 color=colour, lw=0.7, alpha=0.8))
+        if name != "dead_reckoning":
+            draw_ellipses_95(ax, est, every=ellipse_every, colour=colour)
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")

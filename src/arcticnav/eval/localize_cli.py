@@ -19,8 +19,6 @@ from arcticnav.io.bag import open_traverse
 from arcticnav.io.trajectory import write_landmarks_csv, write_tum
 from arcticnav.types import LandmarkMap, Trajectory
 
-CHI2_2DOF_95 = 5.991
-
 
 def localization_config(config_file: Path | None, *, particles: int | None, gps_sigma_m: float | None,
                         traverse_gps_sigma_m: float) -> LocalizationConfig:
@@ -51,7 +49,8 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Ellipse
+
+    from arcticnav.eval.localization import draw_ellipses_95
 
     fig, ax = plt.subplots(figsize=(8, 8))
     if len(landmarks):
@@ -62,16 +61,7 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
         ax.plot(gps_xy_m[:, 0], gps_xy_m[:, 1], ".", color="0.55", ms=3, label="GPS fixes")
     ax.plot(trajectory.position_m[:, 0], trajectory.position_m[:, 1], "-", color="tab:red", lw=1.4,
             label="estimate")
-    if trajectory.position_cov_m2 is not None:
-        for i in range(0, len(trajectory), max(1, ellipse_every)):
-            cov = trajectory.position_cov_m2[i, :2, :2]
-            if not np.all(np.isfinite(cov)):
-                continue
-            w, v = np.linalg.eigh(cov)
-            w = np.sqrt(CHI2_2DOF_95 * w.clip(min=0.0))
-            angle = np.degrees(np.arctan2(v[1, 1], v[0, 1]))
-            ax.add_patch(Ellipse(trajectory.position_m[i, :2], 2 * w[1], 2 * w[0], angle=angle, fill=False,
-                                 color="tab:red", lw=0.7))
+    draw_ellipses_95(ax, trajectory, every=ellipse_every, colour="tab:red")
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
