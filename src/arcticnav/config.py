@@ -209,6 +209,24 @@ class FeatureConfig(_Model):
     ratio: float = Field(0.8, gt=0, le=1, description="Lowe ratio test threshold (best / second best)")
     mutual: bool = Field(False, description="also require mutual nearest neighbours")
     ransac_threshold_px: float = Field(1.0, gt=0, description="essential-matrix RANSAC threshold [px]")
+    grid: tuple[int, int] | None = Field(
+        None,
+        description="spread the budget over (cells across, cells down) of the image: each cell keeps its "
+        "strongest features up to an equal share of max_features, the unused share of sparse cells (sky) "
+        "going to the others; None keeps the strongest features of the whole image",
+    )
+    min_response_frac: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="drop features weaker than this fraction of the frame's strongest response (the corner "
+        "detectors' quality level; None: 0.01 for gftt/harris, no floor for the others)",
+    )
+
+    def model_post_init(self, context: object, /) -> None:
+        """Reject a grid with fewer than one cell across or down."""
+        if self.grid is not None and (self.grid[0] < 1 or self.grid[1] < 1):
+            raise ValueError(f"FeatureConfig.grid: cells must be >= 1 each, got {self.grid}")
 
 
 class LocalizationConfig(_Model):

@@ -12,6 +12,7 @@ from arcticnav.types import CameraModel
 from arcticnav.vision.features import (
     DETECTORS,
     Features,
+    bucket_quotas,
     descriptor_spec,
     detect_features,
     essential_inliers,
@@ -289,3 +290,98 @@ def test_default_config_meets_the_inlier_floor_on_enhanced_faint_snow():
     inl = essential_inliers(a.points_px[pairs[:, 0]], b.points_px[pairs[:, 1]], CAMERA,
                             threshold_px=cfg.ransac_threshold_px)
     assert inl.sum() >= 100
+
+
+# ---------------------------------------------------------------------------------------------- grid bucketing
+def _strong_bottom_weak_top(seed: int = 5) -> np.ndarray:
+    """A strong grain below row 120 (near snow) and a fainter one above (far snow near the horizon)."""
+    rng = np.random.default_rng(seed)
+    img = _texture(rng, std=60.0)
+    img[:120] = _texture(rng, (120, 320), std=25.0)
+    return img
+
+
+@pytest.mark.parametrize("detector", DETECTORS)
+def test_grid_puts_features_in_the_weakly_textured_cells(detector):
+    """Without a grid the strongest features all lie in the strong half; a grid gives the cells of the
+    faint half a share (what the detector finds there), never more than the budget in all."""
+    img = _strong_bottom_weak_top()
+    budget = 120 if detector != "mser" else 40
+    cfg = FeatureConfig(detector=detector, max_features=budget, clahe=False, min_response_frac=1e-3)
+    plain = detect_features(img, cfg)
+    grid = detect_features(img, cfg.model_copy(update={"grid": (4, 4)}))
+    assert len(plain) <= budget and len(grid) <= budget
+    top_plain = (plain.points_px[:, 1] < 120).sum()
+    top_grid = (grid.points_px[:, 1] < 120).sum()
+    assert top_plain <= 0.05 * budget, f"{detector}: {top_plain} strongest features in the faint half"
+    assert len(grid) >= 0.95 * budget
+    assert top_grid >= 0.15 * budget, f"{detector}: only {top_grid} of {len(grid)} grid features in the faint half"
+    assert len(np.unique(grid.points_px, axis=0)) == len(grid)
+    width, dtype = descriptor_spec(detector)[1:]
+    assert grid.descriptors.shape == (len(grid), width) and grid.descriptors.dtype == dtype
+
+
+def test_grid_cells_share_the_budget_evenly_when_all_are_textured():
+    img = _texture(np.random.default_rng(9), std=30.0)
+    f = detect_features(img, FeatureConfig(max_features=160, clahe=False, grid=(4, 2)))
+    assert len(f) == 160
+    cols = np.minimum((f.points_px[:, 0] * 4 / 320).astype(int), 3)
+    rows = np.minimum((f.points_px[:, 1] * 2 / 240).astype(int), 1)
+    per_cell = np.bincount(rows * 4 + cols, minlength=8)
+    assert np.all(per_cell == 20), per_cell
+    # round-robin order: every prefix of 8 k features holds k per cell (new landmarks take a prefix)
+    for k in (1, 5):
+        assert np.all(np.bincount((rows * 4 + cols)[: 8 * k], minlength=8) == k)
+
+
+def test_empty_cells_donate_their_quota():
+    """A textureless sky (top half) holds no feature; its cells' share goes to the ground cells."""
+    rng = np.random.default_rng(4)
+    img = _texture(rng, std=30.0)
+    img[:120] = 200
+    cfg = FeatureConfig(max_features=200, clahe=False)
+    plain = detect_features(img, cfg)
+    grid = detect_features(img, cfg.model_copy(update={"grid": (4, 4)}))
+    assert len(plain) == 200 and len(grid) == 200
+    assert np.all(grid.points_px[:, 1] >= 110)
+
+
+def test_grid_of_one_cell_is_the_plain_budget():
+    img = _strong_bottom_weak_top(6)
+    for detector in ("harris", "sift"):
+        cfg = FeatureConfig(detector=detector, max_features=100, clahe=False)
+        a = detect_features(img, cfg)
+        b = detect_features(img, cfg.model_copy(update={"grid": (1, 1)}))
+        assert len(a) == len(b) == 100
+        assert {tuple(p) for p in a.points_px} == {tuple(p) for p in b.points_px}
+
+
+def test_min_response_frac_keeps_noise_out_of_faint_cells():
+    img = _strong_bottom_weak_top(8)
+    loose = detect_features(img, FeatureConfig(max_features=300, clahe=False, grid=(4, 4), min_response_frac=1e-3))
+    strict = detect_features(img, FeatureConfig(max_features=300, clahe=False, grid=(4, 4), min_response_frac=0.05))
+    assert (strict.points_px[:, 1] < 120).sum() < 0.5 * (loose.points_px[:, 1] < 120).sum()
+    sift = FeatureConfig(detector="sift", max_features=300, clahe=False, grid=(4, 4))
+    n_all = len(detect_features(img, sift))
+    n_floor = len(detect_features(img, sift.model_copy(update={"min_response_frac": 0.5})))
+    assert 0 < n_floor < n_all
+
+
+def test_bucket_quotas_water_fill():
+    assert bucket_quotas(np.array([0, 5, 100, 100]), 100).tolist() == [0, 5, 47, 47]
+    assert bucket_quotas(np.array([3, 4]), 100).tolist() == [3, 4]
+    assert bucket_quotas(np.array([10, 10, 10]), 0).tolist() == [0, 0, 0]
+    q = bucket_quotas(np.array([7, 1, 30, 12, 0, 9]), 40)
+    assert q.sum() <= 40 and np.all(q <= [7, 1, 30, 12, 0, 9])
+    with pytest.raises(ValueError):
+        bucket_quotas(np.array([1, -1]), 5)
+    with pytest.raises(ValueError):
+        bucket_quotas(np.array([1, 1]), -1)
+
+
+def test_grid_config_is_validated():
+    assert FeatureConfig().grid is None and FeatureConfig().min_response_frac is None
+    assert FeatureConfig.model_validate({"grid": [8, 6]}).grid == (8, 6)
+    for bad in ({"grid": (0, 4)}, {"grid": (3,)}, {"min_response_frac": 0.0}, {"min_response_frac": 1.0}):
+        with pytest.raises(ValueError):
+            FeatureConfig(**bad)

@@ -25,6 +25,16 @@ region's equivalent diameter, upright.
 SURF, the thesis's final choice, is patented and absent from the PyPI OpenCV wheels; SIFT and AKAZE
 are the free scale-space detectors closest to it.
 
+Budget (:class:`FeatureConfig`): at most ``max_features`` per frame at distinct image locations,
+optionally above a response floor ``min_response_frac`` (x the frame's strongest response). Without a
+``grid`` the strongest features of the whole frame are kept; on snow these are the near-field grain
+low in the image. With ``grid=(cols, rows)`` the frame is cut into cells and each keeps its strongest
+features up to an equal share of the budget, the share a sparse cell (sky) cannot use going to the
+others (:func:`bucket_quotas`, water filling), so that the far field near the horizon, which
+constrains heading, gets features too. Detectors that cap their own output (GFTT, Harris, ORB,
+AKAZE) then detect ``8 x max_features`` candidates first; the grid can only choose among what the
+detector finds, so a thresholded detector still finds nothing in a cell below its threshold.
+
 Everything here is pure: arrays in, new arrays out, no I/O. The OpenCV detector objects are created
 per call (cheap) so that no state is shared between calls.
 """
@@ -44,6 +54,7 @@ from arcticnav.vision.enhance import check_image, clahe, to_gray
 __all__ = [
     "DETECTORS",
     "Features",
+    "bucket_quotas",
     "descriptor_spec",
     "detect_features",
     "essential_inliers",
@@ -53,7 +64,9 @@ __all__ = [
 DETECTORS: tuple[str, ...] = ("gftt", "harris", "sift", "orb", "akaze", "brisk", "mser")
 _MIN_ESSENTIAL_POINTS = 5  # the five-point algorithm's minimum
 _RANSAC_ATTEMPTS = 3
-_ORB_BORDER_PX = 23  # ORB's compute drops keypoints closer than ceil(halfPatchSize * sqrt(2)) to the border
+_ORB_BORDER_PX = 31  # ORB's compute drops keypoints closer than its edgeThreshold (default 31 px) to the border
+_GRID_CANDIDATES = 8  # with a grid, detectors with a budget of their own find this many x max_features first
+_CORNER_QUALITY = 0.01  # GFTT quality level (fraction of the strongest corner) when none is configured
 
 
 @dataclass(frozen=True)
@@ -142,6 +155,91 @@ def _keep_strongest(keypoints: list, count: int) -> list:
     return kept
 
 
+def _response_floor(keypoints: list, frac: float | None) -> list:
+    """The keypoints whose response is at least ``frac`` x the strongest one (all for ``frac=None``)."""
+    if frac is None or not keypoints:
+        return keypoints
+    floor = frac * max(kp.response for kp in keypoints)
+    return [kp for kp in keypoints if kp.response >= floor]
+
+
+def bucket_quotas(counts: NDArray[np.intp], budget: int) -> NDArray[np.intp]:
+    """How many features each grid cell keeps: an equal share, the unused share of sparse cells
+    going to the others (water filling).
+
+    Parameters
+    ----------
+    counts : (C,) candidates available per cell.
+    budget : total number of features to keep.
+
+    Returns
+    -------
+    (C,) quotas ``k_c = min(counts_c, q)`` at the largest level ``q`` with ``sum(k) <= budget``
+    (``counts`` itself when it fits the budget). The rest of the budget, fewer than the number of cells
+    with more than ``q`` candidates, is for the caller to hand out (:func:`_bucket` gives it to the
+    strongest next candidates).
+
+    Raises
+    ------
+    ValueError : negative counts or budget.
+    """
+    counts = np.asarray(counts, dtype=np.intp)
+    if counts.ndim != 1 or (counts < 0).any() or budget < 0:
+        raise ValueError(f"bucket_quotas: expected (C,) non-negative counts and budget >= 0, got {counts}, {budget}")
+    if counts.sum() <= budget:
+        return counts.copy()
+    lo, hi = 0, int(counts.max())  # sum(min(counts, lo)) <= budget < sum(min(counts, hi))
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if np.minimum(counts, mid).sum() <= budget:
+            lo = mid
+        else:
+            hi = mid
+    return np.minimum(counts, lo)
+
+
+def _bucket(keypoints: list, count: int, grid: tuple[int, int], shape: tuple[int, int]) -> list:
+    """At most ``count`` of ``keypoints`` (sorted strongest first) spread over a ``grid`` of cells.
+
+    Each cell keeps its strongest keypoints up to its quota (:func:`bucket_quotas`); the budget left
+    after the level quotas goes to the strongest next keypoints of the cells that have more. The result
+    is ordered round-robin over the cells: every cell's strongest keypoint (strongest cell first), then
+    every cell's second, and so on, so that any prefix of it (a consumer that takes the first k, as the
+    SLAM filter does for new landmarks) is spread over the image too.
+    """
+    cols, rows = grid
+    height, width = shape
+    cell_of = [
+        min(int(kp.pt[1] * rows / height), rows - 1) * cols + min(int(kp.pt[0] * cols / width), cols - 1)
+        for kp in keypoints
+    ]
+    cells: list[list[int]] = [[] for _ in range(cols * rows)]
+    for i, c in enumerate(cell_of):
+        cells[c].append(i)  # keypoints come strongest first, so each cell's list is too
+    counts = np.array([len(c) for c in cells], dtype=np.intp)
+    quotas = bucket_quotas(counts, count)
+    rest = count - int(quotas.sum())
+    if rest > 0:
+        nxt = [c for c in range(len(cells)) if counts[c] > quotas[c]]
+        nxt.sort(key=lambda c: -keypoints[cells[c][quotas[c]]].response)
+        quotas[nxt[:rest]] += 1
+    rank = {i: r for c, q in zip(cells, quotas) for r, i in enumerate(c[:q])}
+    kept = sorted(rank, key=lambda i: (rank[i], -keypoints[i].response, i))
+    return [keypoints[i] for i in kept]
+
+
+def _select(keypoints: list, config: FeatureConfig, shape: tuple[int, int]) -> list:
+    """The budget of ``config`` applied to detected keypoints: distinct locations, the response
+    floor, then the strongest overall or, with ``config.grid``, spread over the grid cells."""
+    n = config.max_features
+    distinct = _keep_strongest(keypoints, len(keypoints))
+    if config.detector not in ("gftt", "harris"):  # the corners' floor is their quality level
+        distinct = _response_floor(distinct, config.min_response_frac)
+    if config.grid is None:
+        return distinct[:n]
+    return _bucket(distinct, n, config.grid, shape)
+
+
 def _mser_keypoints(gray: NDArray[np.uint8], mask_u8: NDArray[np.uint8] | None) -> list:
     """MSER regions as keypoints at their centroid with size = equivalent-circle diameter."""
     regions, _ = cv2.MSER_create().detectRegions(gray)
@@ -163,35 +261,38 @@ def _detect_and_describe(
 ) -> tuple[list, NDArray | None]:
     """Keypoints and descriptors of ``config.detector`` (OpenCV types)."""
     n = config.max_features
+    budget = n if config.grid is None else _GRID_CANDIDATES * n  # a grid buckets a generous candidate set
     name = config.detector
     if name in ("sift", "orb", "akaze", "brisk"):
         if name == "sift":
             algo = cv2.SIFT_create()  # all keypoints: the budget is applied after removing duplicates
         elif name == "orb":
-            algo = cv2.ORB_create(nfeatures=n)
+            algo = cv2.ORB_create(nfeatures=budget)
         elif name == "akaze":
-            algo = _contrib_factory("AKAZE_create")(max_points=n)
+            algo = _contrib_factory("AKAZE_create")(max_points=budget)
         else:
             algo = _contrib_factory("BRISK_create")()
-        keypoints = _keep_strongest(algo.detect(gray, mask_u8), n)
+        keypoints = _select(algo.detect(gray, mask_u8), config, gray.shape)
         if not keypoints:
             return [], None
         return algo.compute(gray, keypoints)
     if name in ("gftt", "harris"):
-        # ORB's descriptor needs a border of ceil(15 * sqrt(2)) = 22 px: detect only where it can describe
+        # ORB's compute drops keypoints within edgeThreshold = 31 px of the border (its patch needs 22 px):
+        # detect only where it describes, so that the budget is filled
         usable = np.zeros(gray.shape, np.uint8)
         usable[_ORB_BORDER_PX:-_ORB_BORDER_PX, _ORB_BORDER_PX:-_ORB_BORDER_PX] = 255
         mask_u8 = usable if mask_u8 is None else np.minimum(mask_u8, usable)
+        quality = _CORNER_QUALITY if config.min_response_frac is None else config.min_response_frac
         detector = cv2.GFTTDetector_create(
-            maxCorners=n, qualityLevel=0.01, minDistance=3.0, blockSize=3, useHarrisDetector=name == "harris"
+            maxCorners=budget, qualityLevel=quality, minDistance=3.0, blockSize=3, useHarrisDetector=name == "harris"
         )
-        keypoints = _keep_strongest([
+        keypoints = _select([
             cv2.KeyPoint(kp.pt[0], kp.pt[1], kp.size, 0.0, kp.response) for kp in detector.detect(gray, mask_u8)
-        ], n)
+        ], config, gray.shape)
         if not keypoints:
             return [], None
         return cv2.ORB_create().compute(gray, keypoints)  # upright rBRIEF (angle 0), 31 px patch
-    keypoints = _keep_strongest(_mser_keypoints(gray, mask_u8), n)  # mser
+    keypoints = _select(_mser_keypoints(gray, mask_u8), config, gray.shape)  # mser
     if not keypoints:
         return [], None
     return cv2.SIFT_create().compute(gray, keypoints)
@@ -205,7 +306,8 @@ def detect_features(
     Parameters
     ----------
     image : (H, W, 3) uint8 RGB or (H, W) uint8 grey.
-    config : detector name, feature budget and CLAHE settings. With ``config.clahe`` the grey image is
+    config : detector name, feature budget (``max_features``, optional ``grid`` buckets and
+        ``min_response_frac`` floor, see the module docstring) and CLAHE settings. With ``config.clahe`` the grey image is
         CLAHE-enhanced first (clip ``clahe_clip_limit``, ``clahe_tiles`` x ``clahe_tiles`` tiles); pass
         ``clahe=False`` for an image that is already enhanced (the slope stage computes the same one).
     mask : optional (H, W) bool, True where features may lie (the ground below the horizon).
@@ -213,7 +315,7 @@ def detect_features(
     Returns
     -------
     :class:`Features` with at most ``config.max_features`` points at distinct locations (strongest
-    first for detectors that rank them; of several SIFT orientations at one point only the strongest). An image without texture (black, white) gives N = 0 with the detector's descriptor width.
+    first for detectors that rank them; with a grid, round-robin over the cells, each cell strongest first; of several SIFT orientations at one point only the strongest). An image without texture (black, white) gives N = 0 with the detector's descriptor width.
 
     Raises
     ------
