@@ -54,7 +54,9 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
 
     fig, ax = plt.subplots(figsize=(8, 8))
     if len(landmarks):
-        sc = ax.scatter(landmarks.position_m[:, 0], landmarks.position_m[:, 1], c=landmarks.position_m[:, 2],
+        z = landmarks.position_m[:, 2]
+        vmin, vmax = np.percentile(z, [2, 98])  # a few badly ranged far landmarks would flatten the scale
+        sc = ax.scatter(landmarks.position_m[:, 0], landmarks.position_m[:, 1], c=z, vmin=vmin, vmax=vmax,
                         s=2, cmap="viridis", alpha=0.6, label=f"landmarks ({len(landmarks)})")
         fig.colorbar(sc, ax=ax, shrink=0.7, label="landmark height z [m]")
     if len(gps_xy_m):
@@ -62,6 +64,12 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
     ax.plot(trajectory.position_m[:, 0], trajectory.position_m[:, 1], "-", color="tab:red", lw=1.4,
             label="estimate")
     draw_ellipses_95(ax, trajectory, every=ellipse_every, colour="tab:red")
+    # frame the path and the fixes: far landmarks (hundreds of metres, poorly ranged) would shrink it away
+    xy = np.vstack([trajectory.position_m[:, :2], gps_xy_m.reshape(-1, 2)])
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    pad = max(20.0, 0.25 * float(np.max(hi - lo)))
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
