@@ -552,12 +552,19 @@ def plot_map(
         ax.plot(est.position_m[:, 0], est.position_m[:, 1], "-", lw=1.0, color=colour, label=name)
         if name != "dead_reckoning":
             draw_ellipses_95(ax, est, every=ellipse_every, colour=colour)
+    return finish_enu_map(fig, ax, path, title or "localization map with 95 % ellipses (thesis Fig. 43)")
+
+
+def finish_enu_map(fig: Any, ax: Any, path: Path, title: str) -> Path:
+    """Equal-aspect east/north axes, grid, legend and title; save ``fig`` to ``path`` and close it."""
+    import matplotlib.pyplot as plt
+
     ax.set_aspect("equal")
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best")
-    ax.set_title(title or "localization map with 95 % ellipses (thesis Fig. 43)")
+    ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

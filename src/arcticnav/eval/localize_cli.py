@@ -50,7 +50,7 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from arcticnav.eval.localization import draw_ellipses_95
+    from arcticnav.eval.localization import draw_ellipses_95, finish_enu_map
 
     fig, ax = plt.subplots(figsize=(8, 8))
     if len(landmarks):
@@ -70,16 +70,7 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
     pad = max(20.0, 0.25 * float(np.max(hi - lo)))
     ax.set_xlim(lo[0] - pad, hi[0] + pad)
     ax.set_ylim(lo[1] - pad, hi[1] + pad)
-    ax.set_aspect("equal")
-    ax.set_xlabel("east [m]")
-    ax.set_ylabel("north [m]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    ax.set_title(title or "arcticnav localize: estimate, 95 % ellipses, GPS, landmarks")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return finish_enu_map(fig, ax, path, title or "arcticnav localize: estimate, 95 % ellipses, GPS, landmarks")
 
 
 def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | None = None,
