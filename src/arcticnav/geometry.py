@@ -22,6 +22,11 @@ FloatArray = NDArray[np.float64]
 R_BODY_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
+def wrap_angle(angle_rad: ArrayLike) -> FloatArray:
+    """Angles [rad] wrapped to [-pi, pi)."""
+    return (np.asarray(angle_rad, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+
+
 def quat_normalize(q: ArrayLike) -> FloatArray:
     q = np.asarray(q, dtype=np.float64)
     return q / np.linalg.norm(q, axis=-1, keepdims=True)

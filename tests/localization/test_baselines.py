@@ -18,8 +18,8 @@ from arcticnav.localization.baselines import (
     gps_only,
     initial_pose,
     procrustes_yaw,
-    tilt_from_accel,
 )
+from arcticnav.localization.motion import attitude_from_gravity
 from arcticnav.types import CameraModel, Frame, GpsFix, ImuSample, Odometry, Pose
 
 CAMERA = CameraModel(8, 6, 5.0, 5.0, 3.5, 2.5)
@@ -115,17 +115,17 @@ def horizontal_errors(traj, xy: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------- helpers
 
 
-def test_tilt_from_accel_recovers_roll_and_pitch() -> None:
+def test_attitude_from_gravity_recovers_roll_and_pitch() -> None:
     roll, pitch = np.radians(7.0), np.radians(-4.0)
     f = np.array([-GRAVITY_MPS2 * np.sin(pitch), GRAVITY_MPS2 * np.cos(pitch) * np.sin(roll),
                   GRAVITY_MPS2 * np.cos(pitch) * np.cos(roll)])
-    assert np.allclose(tilt_from_accel(f), (roll, pitch), atol=1e-12)
+    assert np.allclose(attitude_from_gravity(f), (roll, pitch), atol=1e-12)
 
 
 def test_accel_model_is_gravity_in_body_frame_at_rest() -> None:
     state = np.zeros(12)
     state[3:6] = (np.radians(7.0), np.radians(-4.0), 1.0)
-    assert np.allclose(tilt_from_accel(accel_model(state)), state[3:5], atol=1e-12)
+    assert np.allclose(attitude_from_gravity(accel_model(state)), state[3:5], atol=1e-12)
     state[6], state[11] = 1.0, 0.2  # forward 1 m/s turning left 0.2 rad/s: centripetal +0.2 m/s^2 on y
     assert accel_model(state)[1] - accel_model(np.where(np.arange(12) >= 6, 0.0, state))[1] == pytest.approx(0.2)
 

@@ -37,7 +37,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from arcticnav.geometry import quat_to_euler, quat_to_matrix
+from arcticnav.geometry import quat_to_euler, quat_to_matrix, wrap_angle
 from arcticnav.types import Frame, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -212,7 +212,7 @@ def attitude_errors(estimate_wxyz: FloatArray, truth_wxyz: FloatArray) -> FloatA
     """(N, 3) roll, pitch, yaw errors [rad], estimate minus truth (ROS RPY angles), wrapped to (-pi, pi]."""
     e = quat_to_euler(np.asarray(estimate_wxyz, dtype=np.float64))
     t = quat_to_euler(np.asarray(truth_wxyz, dtype=np.float64))
-    return (e - t + np.pi) % (2.0 * np.pi) - np.pi
+    return wrap_angle(e - t)
 
 
 def confidence_radius_95(position_cov_m2: FloatArray) -> FloatArray:

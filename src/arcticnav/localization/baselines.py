@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.geometry import quat_from_euler, quat_to_euler
+from arcticnav.geometry import quat_from_euler, quat_to_euler, wrap_angle
+from arcticnav.localization.motion import attitude_from_gravity
 from arcticnav.types import Frame, GpsFix, ImuSample, Odometry, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -116,17 +117,6 @@ def gps_covariance(fix: GpsFix, sigma_m: float | None = None) -> FloatArray:
     return np.diag([(sigma_m * hdop) ** 2, (sigma_m * hdop) ** 2, (sigma_m * vdop) ** 2])
 
 
-def tilt_from_accel(specific_force_body_mps2: FloatArray) -> tuple[float, float]:
-    """(roll, pitch) [rad] of a body at rest from its accelerometer's specific force (body frame).
-
-    At rest the accelerometer reads ``R^T (0, 0, g)``: ``(-g sin p, g cos p sin r, g cos p cos r)``.
-    """
-    f = np.asarray(specific_force_body_mps2, dtype=np.float64).reshape(3)
-    roll = float(np.arctan2(f[1], f[2]))
-    pitch = float(np.arctan2(-f[0], np.hypot(f[1], f[2])))
-    return roll, pitch
-
-
 def _odometry_yaw(odom: Odometry) -> float:
     return float(quat_to_euler(odom.orientation_wxyz)[2])
 
@@ -140,10 +130,6 @@ class InitialPose:
     rpy_rad: FloatArray  # (3,)
     yaw_sigma_rad: float
     yaw_offset_rad: float  # world yaw = odometry-frame yaw + offset
-
-
-def _wrap(angle: FloatArray | float) -> FloatArray:
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def procrustes_yaw(odom_xy_m: FloatArray, gps_xy_m: FloatArray) -> tuple[float, float]:
@@ -205,7 +191,7 @@ def initial_pose(
         if odo:
             centripetal = np.mean([o.linear_velocity_mps * o.angular_velocity_radps for o in odo])
             f_mean = f_mean - np.array([0.0, centripetal, 0.0])
-        roll, pitch = tilt_from_accel(f_mean)
+        roll, pitch = attitude_from_gravity(f_mean)
     # yaw: odometry track vs GPS fixes over the first init_distance_m of travel
     odoms = [o for frame in frames for o in frame.odometry]
     yaw_offset, yaw_sigma = 0.0, np.inf
@@ -221,7 +207,7 @@ def initial_pose(
             odom_at = np.stack([np.interp(t_fix, t_odom, xy_odom[:, i]) for i in (0, 1)], axis=-1)
             gps_at = np.array([f.position_enu_m[:2] for f in window])
             yaw_offset, yaw_sigma = procrustes_yaw(odom_at, gps_at)
-        yaw0 = float(_wrap(_odometry_yaw(odoms[0]) + yaw_offset))
+        yaw0 = float(wrap_angle(_odometry_yaw(odoms[0]) + yaw_offset))
     else:
         yaw0 = 0.0
     if not np.isfinite(yaw_sigma):
@@ -233,10 +219,6 @@ def initial_pose(
         yaw_sigma_rad=float(min(yaw_sigma, np.pi)),
         yaw_offset_rad=float(yaw_offset),
     )
-
-
-def _orientation(roll: float, pitch: float, yaw: float) -> FloatArray:
-    return quat_from_euler(roll, pitch, yaw)
 
 
 # --------------------------------------------------------------------------------------- GPS only
@@ -296,7 +278,7 @@ def gps_only(
         raise ValueError("no valid GPS fix in the traverse: gps_only has nothing to report")
     pos[: valid[0]] = pos[valid[0]]
     cov[: valid[0]] = cov[valid[0]]
-    quats = np.stack([_orientation(0.0, 0.0, y) for y in yaw])
+    quats = np.stack([quat_from_euler(0.0, 0.0, y) for y in yaw])
     return Trajectory(t_s=t, position_m=pos, orientation_wxyz=quats, position_cov_m2=cov)
 
 
@@ -351,7 +333,7 @@ def dead_reckoning(
         p = jac @ p @ jac.T + g @ q @ g.T
         x += chord * np.cos(heading)
         y += chord * np.sin(heading)
-        yaw = float(_wrap(yaw + 2.0 * half))
+        yaw = float(wrap_angle(yaw + 2.0 * half))
 
     for i, frame in enumerate(frames):
         for odom in frame.odometry:
@@ -364,7 +346,7 @@ def dead_reckoning(
         if t_prev is not None:
             advance(frame.t_s - t_prev)
         pos[i] = (x, y, z)
-        quats[i] = _orientation(roll, pitch, yaw)
+        quats[i] = quat_from_euler(roll, pitch, yaw)
         cov[i, :2, :2] = p[:2, :2]
         cov[i, 2, 2] = var_z
         att[i] = np.diag([1e-4, 1e-4, p[2, 2]])
@@ -406,7 +388,7 @@ def ekf_motion(state: FloatArray, dt_s: float) -> FloatArray:
     x = np.array(state, dtype=np.float64)
     x[_P] = x[_P] + _rot(x[_A]) @ x[_V] * dt_s
     x[_A] = x[_A] + _euler_rates(x[_A]) @ x[_W] * dt_s
-    x[_A] = _wrap(x[_A])
+    x[_A] = wrap_angle(x[_A])
     return x
 
 
@@ -469,7 +451,7 @@ class _Ekf:
         """Kalman update with innovation ``z - hx``, Jacobian ``h``; rejected when Mahalanobis^2 > gate."""
         innov = np.asarray(z, dtype=np.float64) - hx
         for k in angle_rows:
-            innov[k] = _wrap(innov[k])
+            innov[k] = wrap_angle(innov[k])
         s = h @ self.p @ h.T + r
         try:
             s_inv = np.linalg.inv(s)
@@ -481,7 +463,7 @@ class _Ekf:
             return False
         k_gain = self.p @ h.T @ s_inv
         self.x = self.x + k_gain @ innov
-        self.x[_A] = _wrap(self.x[_A])
+        self.x[_A] = wrap_angle(self.x[_A])
         i_kh = np.eye(_N) - k_gain @ h
         self.p = i_kh @ self.p @ i_kh.T + k_gain @ r @ k_gain.T  # Joseph form
         return True
@@ -575,7 +557,7 @@ def ekf(
         if frame.odometry:
             last_odom = frame.odometry[-1]
         pos[i] = filt.x[_P]
-        quats[i] = _orientation(*filt.x[_A])
+        quats[i] = quat_from_euler(*filt.x[_A])
         cov[i] = filt.p[_P, _P]
         att[i] = filt.p[_A, _A]
     t = np.array([f.t_s for f in frames], dtype=np.float64)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.geometry import quat_multiply, quat_to_euler
+from arcticnav.geometry import quat_multiply, quat_to_euler, wrap_angle
 from arcticnav.types import Odometry, VelocityCommand
 
 FloatArray = NDArray[np.float64]
@@ -66,7 +66,7 @@ def odometry_increment(previous: Odometry | None, odometry: Sequence[Odometry]) 
     t, xy, quats = t[good], xy[good], quats[good]
     w, x, y, z = quats.T
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    dyaw = (np.diff(yaw) + np.pi) % (2.0 * np.pi) - np.pi
+    dyaw = wrap_angle(np.diff(yaw))
     mid = yaw[:-1] + 0.5 * dyaw
     d = np.diff(xy, axis=0)
     distance = float(np.sum(d[:, 0] * np.cos(mid) + d[:, 1] * np.sin(mid)))
@@ -215,7 +215,7 @@ def gravity_proposal(
     var_meas = (sigma_mps2 / np.linalg.norm(f)) ** 2
     gain = var_prior / (var_prior + var_meas)
     innovation = measured[None, :] - euler[:, :2]
-    innovation = (innovation + np.pi) % (2.0 * np.pi) - np.pi
+    innovation = wrap_angle(innovation)
     post_mean = euler[:, :2] + gain * innovation
     post_sigma = np.sqrt((1.0 - gain) * var_prior)
     rp = post_mean + post_sigma * rng.standard_normal(post_mean.shape)

@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.config import LocalizationConfig
-from arcticnav.geometry import quat_from_euler, quat_multiply, quat_to_matrix
+from arcticnav.geometry import quat_from_euler, quat_multiply, quat_to_matrix, wrap_angle
 from arcticnav.localization.association import (
     DEFAULT_MAX_DISTANCE,
     descriptor_distances,
@@ -393,7 +393,7 @@ class ParticleFilter:
                 y = s[:, None] * rel[..., 0] + c[:, None] * rel[..., 1]
                 arr[..., 0] = pivots[:, None, 0] + x
                 arr[..., 1] = pivots[:, None, 1] + y
-            self.lm[..., 1] = (self.lm[..., 1] + dyaw[:, None] + np.pi) % (2 * np.pi) - np.pi
+            self.lm[..., 1] = wrap_angle(self.lm[..., 1] + dyaw[:, None])
             qz = np.zeros((n, 4))
             qz[:, 0], qz[:, 3] = np.cos(0.5 * dyaw), np.sin(0.5 * dyaw)
             self.orientations_wxyz = quat_multiply(qz, self.orientations_wxyz)
@@ -703,7 +703,7 @@ def fit_initial_state(
     var_xy = var_h / len(good) + yaw_sigma**2 * lever
     z0 = float(np.mean(g[:, 2]))
     cov = np.diag([var_xy, var_xy, var_v / len(good)])
-    yaw0 = float((yaw0 + np.pi) % (2 * np.pi) - np.pi)
+    yaw0 = float(wrap_angle(yaw0))
     return InitialState(np.array([xy0[0], xy0[1], z0]), cov, yaw0, yaw_sigma, *roll_pitch_rad)
 
 

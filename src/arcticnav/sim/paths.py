@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from arcticnav.geometry import wrap_angle
+
 PATH_KINDS = ("straight", "loop", "switchback")
 
 
@@ -126,7 +128,7 @@ class PurePursuit:
         target = self._point_at(self._progress_m + self.lookahead_m)
         dx, dy = target - xy_m
         alpha = np.arctan2(dy, dx) - yaw_rad
-        alpha = (alpha + np.pi) % (2.0 * np.pi) - np.pi
+        alpha = float(wrap_angle(alpha))
         distance = max(float(np.hypot(dx, dy)), 1e-6)
         speed = self.speed_mps * max(0.3, np.cos(alpha))
         omega = 2.0 * speed * np.sin(alpha) / distance
