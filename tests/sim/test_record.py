@@ -101,3 +101,19 @@ def test_recorded_traverse_is_a_registered_source(recorded, tmp_path):
     assert sum(1 for _ in source) == summary.frames
     with pytest.raises(ValueError, match="not a recognised data source"):
         open_source(tmp_path)
+
+
+def test_is_complete_only_for_a_cleanly_closed_recording(recorded, tmp_path):
+    from arcticnav.io.bag import is_complete
+
+    assert is_complete(recorded[1])
+    assert not is_complete(tmp_path / "nowhere")
+    half = tmp_path / "half"
+    (half / "bag").mkdir(parents=True)
+    (half / "bag" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    (half / "traverse.yaml").write_text("complete: false\n")
+    assert not is_complete(half)  # the writer was killed before close()
+    (half / "traverse.yaml").write_text("complete: true\n")
+    assert is_complete(half)
+    (half / "bag" / "metadata.yaml").unlink()
+    assert not is_complete(half)  # no bag metadata: a killed writer

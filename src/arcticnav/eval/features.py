@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.config import FeatureConfig, SimConfig, TextureConfig
+from arcticnav.io.bag import is_complete
 from arcticnav.types import CameraModel, FrameTruth
 from arcticnav.vision.enhance import clahe, to_gray
 from arcticnav.vision.features import DETECTORS, Features, detect_features, essential_inliers, match_features
@@ -112,7 +113,7 @@ def ensure_traverse(world: str, weather: str, cache_dir: Path, *, seed: int,
     textures = TextureConfig() if grain_contrast is None else TextureConfig(grain_contrast=grain_contrast)
     tag = "" if grain_contrast is None else f"_g{grain_contrast:.3f}"
     path = Path(cache_dir) / f"{world}_{weather}_s{seed}_{round(duration_s)}s{tag}"
-    if not (path / "traverse.yaml").exists():
+    if not is_complete(path):
         config = SimConfig(world=world, weather=weather, seed=seed, duration_s=duration_s, textures=textures)
         record_traverse(config, path, path="straight", overwrite=True)
     return path

@@ -34,10 +34,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from numpy.typing import NDArray
 
 from arcticnav.geometry import quat_to_euler, quat_to_matrix, wrap_angle
+from arcticnav.io.bag import is_complete
 from arcticnav.types import Frame, Trajectory
 
 FloatArray = NDArray[np.float64]
@@ -81,16 +81,6 @@ def traverse_dir(cache_dir: Path, site: SiteSpec, gps_model: str) -> Path:
     return Path(cache_dir) / f"{site.name}_{gps_model}"
 
 
-def _complete(path: Path) -> bool:
-    meta = path / "traverse.yaml"
-    if not meta.is_file() or not (path / "bag" / "metadata.yaml").is_file():
-        return False
-    try:
-        return bool((yaml.safe_load(meta.read_text()) or {}).get("complete", False))
-    except (OSError, yaml.YAMLError):
-        return False
-
-
 def ensure_traverse(
     cache_dir: Path, site: SiteSpec, gps_model: str, *, progress: Callable[[float], None] | None = None
 ) -> Path:
@@ -102,7 +92,7 @@ def ensure_traverse(
     if gps_model not in ("white", "markov"):
         raise ValueError(f"gps_model must be 'white' or 'markov', got {gps_model!r}")
     out = traverse_dir(cache_dir, site, gps_model)
-    if _complete(out):
+    if is_complete(out):
         return out
     os.environ.setdefault("MUJOCO_GL", "egl")
     from arcticnav.config import CameraConfig, GpsConfig, SimConfig

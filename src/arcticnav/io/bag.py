@@ -972,6 +972,18 @@ def _resolve(path: Path) -> tuple[Path, Path]:
     )
 
 
+def is_complete(path: str | Path) -> bool:
+    """Whether ``path`` holds a traverse whose writer closed cleanly (``complete: true`` and the bag's
+    ``metadata.yaml``); False for a missing, unreadable, interrupted or recovered recording."""
+    path = Path(path)
+    if not (path / BAG_DIRNAME / "metadata.yaml").is_file():
+        return False
+    try:
+        return bool(_read_meta(path / META_FILENAME).get("complete", False))
+    except ValueError:
+        return False
+
+
 def _read_meta(path: Path) -> dict[str, Any]:
     if not path.exists():
         return {}
