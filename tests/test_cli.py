@@ -191,6 +191,9 @@ def test_localize_writes_tum_landmarks_and_map(short_traverse, tmp_path):
     assert np.all(np.isfinite(est.position_m)) and np.allclose(np.linalg.norm(est.orientation_wxyz, axis=1), 1.0, atol=1e-5)
     # 8 s of 1 Hz white GPS at 10 m: the estimate must sit within the GPS error band of the truth
     assert np.mean(np.linalg.norm(est.position_m[:, :2] - truth_xy, axis=1)) < 10.0
+    smoothed = read_tum(out / "trajectory_smoothed.tum")  # the whole-log estimate: same frames, same band
+    assert np.array_equal(smoothed.t_s, est.t_s) and np.all(np.isfinite(smoothed.position_m))
+    assert np.mean(np.linalg.norm(smoothed.position_m[:, :2] - truth_xy, axis=1)) < 10.0
     read_landmarks_csv(out / "landmarks.csv")
     assert (out / "map.png").stat().st_size > 10_000
 

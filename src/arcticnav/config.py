@@ -265,6 +265,19 @@ class LocalizationConfig(_Model):
     sigma_w_frac: float = Field(
         0.1, ge=0, description="yaw-rate noise proportional to the yaw rate (skid-steer slip) [fraction]"
     )
+    calibrate_odometry: bool = Field(
+        True, description="estimate the odometric distance scale and yaw-rate scale errors from GPS in the "
+        "shared drift filter and the smoother (beyond the thesis; encoder scale and skid-steer slip)",
+    )
+    calib_scale_sigma_frac: float = Field(
+        0.05, gt=0, description="prior sigma of the odometric distance scale error [fraction]"
+    )
+    calib_yaw_scale_sigma_frac: float = Field(
+        0.05, gt=0, description="prior sigma of the odometric yaw-rate scale error [fraction]"
+    )
+    calib_walk_frac_per_sqrt_m: float = Field(
+        0.0005, ge=0, description="random walk of both scale errors: sigma after d metres is this * sqrt(d)"
+    )
     pixel_sigma_px: float = Field(1.5, gt=0, description="feature measurement noise R (eq 47) [px]")
     vision_weight_exponent: float = Field(
         1.0, ge=0, le=1, description="tempering of the visual association likelihoods (1: thesis)"

@@ -17,6 +17,7 @@ from arcticnav.eval.localization import (
     confidence_radius_95,
     coverage_fraction,
     error_stats,
+    gps_information_bound,
     match_times,
     plot_map,
     plot_pose_panels,
@@ -185,9 +186,15 @@ def test_quick_study_end_to_end(tmp_path: Path) -> None:
     from arcticnav.eval.localization import run_localization_eval
 
     cache = Path(__file__).resolve().parents[2] / "out" / "loc_traverses"
-    m = run_localization_eval(tmp_path, quick=True, estimators=["gps_only", "dead_reckoning", "ekf"], cache_dir=cache)
+    m = run_localization_eval(tmp_path, quick=True, estimators=["gps_only", "dead_reckoning", "ekf", "odometry_smoothed"],
+                              cache_dir=cache)
     run = m["runs"]["quick_switchback"]["white"]
     assert run["ekf"]["ape_xy_m"]["mean"] < run["gps_only"]["ape_xy_m"]["mean"]
+    # the whole-log smoother of the odometry is smooth (odometry-like RPE) and GPS-anchored
+    assert run["odometry_smoothed"]["rpe_10m"]["translation_m"]["mean"] < run["ekf"]["rpe_10m"]["translation_m"]["mean"]
+    assert run["odometry_smoothed"]["ape_xy_m"]["mean"] < run["gps_only"]["ape_xy_m"]["mean"]
+    bound = run["_gps_information_bound"]
+    assert 0 < bound["smoothed_ape_m"] < 0.5 * run["gps_only"]["ape_m"]["mean"]  # averaging beats single fixes
     assert (tmp_path / "metrics.json").is_file() and (tmp_path / "table6.md").is_file()
     assert (tmp_path / "quick_switchback_white" / "ekf.tum").is_file()
 
@@ -240,3 +247,28 @@ def test_resimulated_gps_keeps_times_and_follows_the_receiver_model() -> None:
     c = [f.gps[0].position_enu_m for f in resimulate_gps(frames, truth, gps_config=noisy, origin=MENDENHALL, seed=2)]
     assert np.array_equal(a, b) and not np.allclose(a, c)
     assert frames[0].gps[0].status == -1  # inputs untouched
+
+
+def test_gps_information_bound_of_known_fix_errors() -> None:
+    """Fixes with a constant error e: the whole-log oracle's error is |e|; alternating errors +-a average out."""
+    from arcticnav.types import Frame, GpsFix
+
+    truth = line(21)
+    cam = None
+
+    def frames_with(errors):
+        out = []
+        for k, t in enumerate(truth.t_s):
+            fix = GpsFix(float(t), 0.0, 0.0, 0.0, truth.position_m[k] + errors[k], np.eye(3), 1.0, 1.6)
+            out.append(Frame(k, float(t), np.zeros((1, 1, 3), np.uint8), cam, None, [fix], [], []))
+        return out
+
+    const = np.tile([3.0, -4.0, 0.0], (21, 1))
+    b = gps_information_bound(truth, frames_with(const))
+    assert b["smoothed_ape_m"] == pytest.approx(5.0)
+    assert b["causal_ape_mean_m"] == pytest.approx(5.0)
+    alternating = np.array([[2.0 * (-1) ** k, 0.0, 0.0] for k in range(21)])
+    b = gps_information_bound(truth, frames_with(alternating))
+    assert b["smoothed_ape_m"] == pytest.approx(2.0 / 21)  # one unpaired +2 over 21 fixes
+    assert b["causal_ape_mean_m"] > b["smoothed_ape_m"]  # the running mean starts at a single fix
+    assert gps_information_bound(truth, []) == {}

@@ -10,6 +10,13 @@ compares them with the simulator's ``/truth/pose``:
   tau 120 s. Recordings are cached (``cache_dir``) and re-used; missing ones are recorded. The camera
   runs at 2 Hz and the rover cruises at 1 m/s to keep rendering time sane (the defaults are 5 Hz and
   0.6 m/s).
+* estimators: causal (``gps_only``, ``dead_reckoning``, ``ekf``, ``slam``: each pose from the data up
+  to its time, what runs live) and non-causal (``odometry_smoothed``, ``slam_smoothed``: the
+  smoother of :mod:`arcticnav.localization.smoother` over the dead-reckoning track or the filter's
+  odometric trajectory, every fix informing every pose, what a log gives afterwards). Each run also
+  records ``_gps_information_bound``: the error of an oracle that knows the true path up to a constant
+  offset and estimates it from the same fixes (causal and whole-log), the floor that no estimator
+  whose frame only the GPS fixes can beat on that draw.
 * metrics (pure functions, no alignment since GPS fixes the frame): APE mean/median/RMSE/max (3D and
   horizontal), RPE over 10 m of travelled distance, roll/pitch/yaw errors, the horizontal 95 %
   confidence radius from ``position_cov_m2`` (chi-square 2 dof, 5.991) and the fraction of frames whose
@@ -27,6 +34,7 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, replace
@@ -367,8 +375,10 @@ def traverse_gps_config(traverse_path: Path) -> tuple[Any, Any]:
 
 # ------------------------------------------------------------------------------------------- estimators
 
-BASELINE_NAMES = ("gps_only", "dead_reckoning", "ekf")
-ALL_ESTIMATORS = (*BASELINE_NAMES, "slam")
+BASELINE_NAMES = ("gps_only", "dead_reckoning", "ekf", "odometry_smoothed")
+ALL_ESTIMATORS = (*BASELINE_NAMES, "slam", "slam_smoothed")
+#: Estimators that use the whole log (non-causal): compared with each other, not with the causal ones.
+SMOOTHED_ESTIMATORS = ("odometry_smoothed", "slam_smoothed")
 
 
 def slam_available() -> bool:
@@ -381,19 +391,58 @@ def slam_available() -> bool:
 
 
 def available_estimators() -> tuple[str, ...]:
-    """The baselines, plus ``"slam"`` when the SLAM filter imports."""
+    """The baselines, plus ``"slam"`` and ``"slam_smoothed"`` when the SLAM filter imports."""
     return ALL_ESTIMATORS if slam_available() else BASELINE_NAMES
 
 
-def _slam_config(particles: int) -> Any:
-    """A default LocalizationConfig with ``particles`` particles (whatever the field is called)."""
+def _slam_config(particles: int, gps_model: str = "white") -> Any:
+    """The default LocalizationConfig with ``particles`` particles and the receiver's error model.
+
+    The filter is told the receiver's error model (white, or Gauss-Markov with the default
+    ``gps_markov_tau_s``), as a user who characterised their receiver would configure it; the EKF
+    baseline, like robot_localization, assumes independent fixes either way.
+    """
     from arcticnav.config import LocalizationConfig
 
-    fields = getattr(LocalizationConfig, "model_fields", {})
-    for name in ("particles", "n_particles", "num_particles", "particle_count"):
-        if name in fields:
-            return LocalizationConfig(**{name: particles})
-    return LocalizationConfig()
+    return LocalizationConfig(particles=particles, gps_error_model=gps_model)
+
+
+def smoothed_odometry(frames: list[Frame], config: Any) -> Trajectory:
+    """Baseline: wheel odometry (dead reckoning) fused with every fix by the smoother of
+    :mod:`arcticnav.localization.smoother` (what a user without a camera gets from a log)."""
+    from arcticnav.localization import baselines
+    from arcticnav.localization.smoother import fuse_gps
+
+    dr = baselines.dead_reckoning(frames)
+    track = Trajectory(dr.t_s, dr.position_m, dr.orientation_wxyz)  # its absolute covariance is not relative
+    return fuse_gps(track, [g for f in frames for g in f.gps], config).smoothed
+
+
+def gps_information_bound(truth: Trajectory, frames: list[Frame]) -> dict[str, float]:
+    """Mean position error of an oracle that knows the true trajectory up to a constant offset, which it
+    estimates from the fixes: the running mean of (fix - truth) up to each frame (causal) or over the
+    whole traverse (smoothed). No estimator whose frame only GPS fixes does better on this GPS draw
+    without knowing the receiver's error; evaluation only (it reads truth).
+    """
+    from arcticnav.localization.gps import usable
+
+    fixes = [f for fr in frames for f in fr.gps if usable(f)]
+    if not fixes:
+        return {}
+    tf = np.array([f.t_s for f in fixes])
+    err = np.array([f.position_enu_m for f in fixes]) - np.column_stack(
+        [np.interp(tf, truth.t_s, truth.position_m[:, k]) for k in range(3)]
+    )
+    running = np.cumsum(err, axis=0) / np.arange(1, len(err) + 1)[:, None]
+    seen = np.searchsorted(tf, truth.t_s, side="right") - 1
+    causal = running[seen[seen >= 0]]
+    total = err.mean(axis=0)
+    return {
+        "causal_ape_mean_m": float(np.mean(np.linalg.norm(causal, axis=1))),
+        "causal_ape_xy_mean_m": float(np.mean(np.linalg.norm(causal[:, :2], axis=1))),
+        "smoothed_ape_m": float(np.linalg.norm(total)),
+        "smoothed_ape_xy_m": float(np.linalg.norm(total[:2])),
+    }
 
 
 def run_estimator(
@@ -406,27 +455,39 @@ def run_estimator(
     slam_config: Any = None,
     landmarks_csv: Path | None = None,
     stream: Iterable[Frame] | None = None,
+    gps_model: str = "white",
+    odometric_out: Path | None = None,
 ) -> tuple[Trajectory, dict[str, Any]]:
     """Run estimator ``name`` on a traverse: (trajectory, extra info such as runtime and diagnostics).
 
-    ``slam_config`` (a LocalizationConfig) replaces the default one with ``particles`` particles;
-    ``landmarks_csv`` receives the SLAM landmark map. ``stream`` replaces the traverse's own frames
-    (with images) for SLAM, ``frames`` (images not needed) for the baselines.
+    ``slam_config`` (a LocalizationConfig) replaces the default one with ``particles`` particles and
+    the ``gps_model`` receiver model (also used by the smoothers); ``landmarks_csv`` receives the SLAM
+    landmark map, ``odometric_out`` (an ``.npz``) the SLAM's odometric trajectory. ``stream`` replaces
+    the traverse's own frames (with images) for SLAM, ``frames`` (images not needed) for the baselines.
+    ``"slam_smoothed"`` runs the filter and smooths its odometric trajectory with every fix.
     """
     from arcticnav.localization import baselines
 
     t0 = time.perf_counter()
     info: dict[str, Any] = {}
-    if name in BASELINE_NAMES:
+    cfg = slam_config if slam_config is not None else _slam_config(particles, gps_model)
+    if name == "odometry_smoothed":
+        traj = smoothed_odometry(frames if frames is not None else load_sensor_frames(traverse_path), cfg)
+    elif name in BASELINE_NAMES:
         traj = baselines.BASELINES[name](frames if frames is not None else load_sensor_frames(traverse_path))
-    elif name == "slam":
+    elif name in ("slam", "slam_smoothed"):
         from arcticnav.io.bag import open_traverse
         from arcticnav.localization.particle_filter import localize
+        from arcticnav.localization.smoother import fuse_gps
 
-        cfg = slam_config if slam_config is not None else _slam_config(particles)
         source = stream if stream is not None else open_traverse(traverse_path)
         result = localize(source, cfg, rng=np.random.default_rng(seed))
         traj = result.trajectory
+        if odometric_out is not None:
+            save_estimate(odometric_out, result.odometric)
+        if name == "slam_smoothed":
+            fixes = [g for f in (frames or load_sensor_frames(traverse_path)) for g in f.gps]
+            traj = fuse_gps(result.odometric, fixes, cfg).smoothed
         if landmarks_csv is not None:
             from arcticnav.io.trajectory import write_landmarks_csv
 
@@ -585,6 +646,10 @@ def check_targets(runs: dict[str, dict[str, dict[str, Any]]], *, estimator: str 
     if white:
         m = white["ape_m"]["mean"]
         out["white_ape_mean_le_0.5m"] = verdict(m, bool(m <= 0.5))
+        bound = runs.get(site, {}).get("white", {}).get("_gps_information_bound", {})
+        key = "smoothed_ape_m" if estimator in SMOOTHED_ESTIMATORS else "causal_ape_mean_m"
+        if key in bound:  # what an oracle with perfect relative motion gets from the same fixes
+            out["white_ape_information_bound_m"] = bound[key]
     if markov and ref:
         ratio = markov["ape_m"]["mean"] / ref["ape_m"]["mean"]
         out["markov_ape_ratio_le_0.7"] = verdict(ratio, bool(ratio <= 0.7))
@@ -747,6 +812,7 @@ def run_localization_eval(
                 "_frames": len(frames),
                 "_duration_s": float(truth.t_s[-1] - truth.t_s[0]),
             }
+            per_est["_gps_information_bound"] = gps_information_bound(truth, frames)
             runs.setdefault(site.name, {})[model] = per_est
             estimates: dict[str, Trajectory] = {}
             for name in names:
@@ -755,12 +821,24 @@ def run_localization_eval(
                     say(f"{site.name}/{model}: {name} (re-used {saved})")
                     traj = load_estimate(saved)
                     info = json.loads(saved.with_suffix(".json").read_text())
+                elif name == "slam_smoothed" and (run_dir / "slam_odometric.npz").is_file() and "slam" in estimates:
+                    from arcticnav.localization.smoother import fuse_gps
+
+                    say(f"{site.name}/{model}: {name} (smoothing the filter's odometric trajectory)")
+                    t0 = time.perf_counter()
+                    cfg = slam_config if slam_config is not None else _slam_config(particles, model)
+                    fixes = [g for f in frames for g in f.gps]
+                    traj = fuse_gps(load_estimate(run_dir / "slam_odometric.npz"), fixes, cfg).smoothed
+                    info = {"runtime_s": time.perf_counter() - t0, "smoothed_from": "slam_odometric.npz"}
+                    save_estimate(saved, traj)
+                    saved.with_suffix(".json").write_text(json.dumps(info, indent=1))
                 else:
                     say(f"{site.name}/{model}: {name}")
                     try:
                         traj, info = run_estimator(
                             name, traverse, frames=frames, particles=particles, seed=seed,
                             slam_config=slam_config, landmarks_csv=run_dir / "slam_landmarks.csv",
+                            gps_model=model, odometric_out=run_dir / "slam_odometric.npz",
                         )
                     except Exception as exc:  # noqa: BLE001 - one failing estimator must not lose the study
                         per_est[name] = {"error": f"{type(exc).__name__}: {exc}"}
@@ -828,17 +906,29 @@ def gps_monte_carlo(
         for gps_seed in gps_seeds:
             redrawn = list(resimulate_gps(frames, truth, gps_config=gps_config, origin=origin, seed=gps_seed))
             per_seed[str(gps_seed)] = {}
+            odometric: Trajectory | None = None
             for name in estimators:
                 say(f"monte carlo {site}/{model} gps seed {gps_seed}: {name}")
-                stream = None
-                if name == "slam":
-                    from arcticnav.io.bag import open_traverse
-
-                    stream = resimulate_gps(open_traverse(path), truth, gps_config=gps_config, origin=origin,
-                                            seed=gps_seed)
                 try:
-                    traj, _ = run_estimator(name, path, frames=redrawn, particles=particles, seed=seed,
-                                            slam_config=slam_config, stream=stream)
+                    if name == "slam_smoothed" and odometric is not None:  # the slam run's, smoothed
+                        from arcticnav.localization.smoother import fuse_gps
+
+                        cfg = slam_config if slam_config is not None else _slam_config(particles, model)
+                        traj = fuse_gps(odometric, [g for f in redrawn for g in f.gps], cfg).smoothed
+                    else:
+                        stream = None
+                        if name in ("slam", "slam_smoothed"):
+                            from arcticnav.io.bag import open_traverse
+
+                            stream = resimulate_gps(open_traverse(path), truth, gps_config=gps_config,
+                                                    origin=origin, seed=gps_seed)
+                        with tempfile.TemporaryDirectory() as tmp:
+                            odo_path = Path(tmp) / "odometric.npz"
+                            traj, _ = run_estimator(name, path, frames=redrawn, particles=particles, seed=seed,
+                                                    slam_config=slam_config, stream=stream, gps_model=model,
+                                                    odometric_out=odo_path)
+                            if name == "slam":
+                                odometric = load_estimate(odo_path)
                 except Exception as exc:  # noqa: BLE001 - keep the other seeds
                     per_seed[str(gps_seed)][name] = {"error": f"{type(exc).__name__}: {exc}"}
                     continue

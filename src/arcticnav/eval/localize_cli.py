@@ -1,7 +1,9 @@
 """``arcticnav localize``: the feature front end and the particle filter on one recorded traverse.
 
 Reads only the sensors (never ``/truth``): writes ``trajectory.tum`` (timestamp tx ty tz qx qy qz qw, world
-ENU of the traverse), ``landmarks.csv`` (:mod:`arcticnav.io.trajectory`), ``map.png`` (estimate with 95 %
+ENU of the traverse; the causal filter, as the rover had it live), ``trajectory_smoothed.tum`` (the
+filter's odometric trajectory fused with every fix by :func:`arcticnav.localization.smoother.fuse_gps`:
+the better estimate of a recorded log), ``landmarks.csv`` (:mod:`arcticnav.io.trajectory`), ``map.png`` (estimate with 95 %
 ellipses, GPS fixes, landmarks coloured by height) and ``summary.json``.
 """
 
@@ -78,6 +80,7 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
                      on_progress: Callable[[float], None] | None = None) -> dict:
     """Localize one traverse and write the outputs; returns the summary written to ``summary.json``."""
     from arcticnav.localization.particle_filter import localize
+    from arcticnav.localization.smoother import fuse_gps
 
     traverse = open_traverse(traverse_path)
     out = Path(out_dir)
@@ -86,10 +89,12 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
                                  traverse_gps_sigma_m=traverse.gps_sigma_rated_m)
     n = max(len(traverse), 1)
     gps: list[np.ndarray] = []
+    fixes: list = []
 
     def frames():
         for frame in traverse:
             gps.extend(f.position_enu_m[:2] for f in frame.gps if f.valid and np.all(np.isfinite(f.position_enu_m)))
+            fixes.extend(frame.gps)
             yield frame
 
     def progress(index: int) -> None:
@@ -98,6 +103,8 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
 
     result = localize(frames(), config, rng=np.random.default_rng(seed), on_frame=progress)
     write_tum(out / "trajectory.tum", result.trajectory)
+    smoothed = fuse_gps(result.odometric, fixes, config)
+    write_tum(out / "trajectory_smoothed.tum", smoothed.smoothed)
     write_landmarks_csv(out / "landmarks.csv", result.landmarks)
     gps_xy = np.array(gps).reshape(-1, 2)
     map_figure(out / "map.png", result.trajectory, gps_xy, result.landmarks,
@@ -112,7 +119,9 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
         "gps_sigma_rated_m": config.gps_sigma_rated_m,
         "filter_ms_per_frame_median": float(np.median(ms)) if ms.size else None,
         "initial_yaw_deg": float(np.degrees(result.diagnostics.get("initial_yaw_rad", float("nan")))),
-        "outputs": ["trajectory.tum", "landmarks.csv", "map.png", "summary.json"],
+        "odometry_scale_error_frac": smoothed.scale_error,
+        "odometry_yaw_scale_error_frac": smoothed.yaw_scale_error,
+        "outputs": ["trajectory.tum", "trajectory_smoothed.tum", "landmarks.csv", "map.png", "summary.json"],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -170,6 +170,11 @@ class PoseEstimate:
     features: int
     resampled: bool
     vision_exponent: float = 1.0
+    # the same pose in the odometric frame (before the shared GPS corrections) and the particle spread alone
+    odometric_position_m: FloatArray | None = None
+    odometric_orientation_wxyz: FloatArray | None = None
+    spread_position_cov_m2: FloatArray | None = None
+    spread_attitude_cov_rad2: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -182,12 +187,16 @@ class SlamResult:
     infinity, as the particle-weighted mean estimate when it left the active set (culled, dropped, or
     at the end), world ENU. ``diagnostics``: per-frame arrays (``ess``, ``active_landmarks``,
     ``associated``, ``features``, ``resampled``, ``ms_per_frame``) and scalars (``initial_yaw_rad``,
-    ``initial_yaw_sigma_rad``, ``init_frames``, ``bad_frames``).
+    ``initial_yaw_sigma_rad``, ``init_frames``, ``bad_frames``). ``odometric``: the same weighted mean
+    in the odometric frame, i.e. before the shared GPS corrections of ``gps_fusion="eskf"`` (what vision
+    and odometry alone estimate, drifting), with the particle spread as its covariance; the input of
+    :func:`arcticnav.localization.smoother.smooth_gps`.
     """
 
     trajectory: Trajectory
     landmarks: LandmarkMap
     diagnostics: dict = field(default_factory=dict)
+    odometric: Trajectory | None = None
 
 
 # --------------------------------------------------------------------------------------------------
@@ -281,6 +290,9 @@ class ParticleFilter:
             "zinv": np.zeros((n, s, 2, 2)), "logdet": np.zeros((n, s)), "behind": np.zeros((n, s), dtype=bool),
         }
         self._archive: list[tuple[NDArray, NDArray, NDArray, NDArray]] = []
+        # the rigid GPS corrections applied so far, composed: world <- odometric frame (yaw about z, shift)
+        self._frame_yaw_rad = 0.0
+        self._frame_shift_m = np.zeros(3)
         self._t_s = float(t0_s)
         self._last_odometry: Odometry | None = None
         self._last_command: VelocityCommand | None = None
@@ -378,6 +390,28 @@ class ParticleFilter:
         dyaw = sigma_yaw * self._rng.standard_normal(n)
         self._move_rigidly(shift, dyaw, self.positions_m)
 
+    def _track_frame(self, shift_m: FloatArray, dyaw_rad: float, pivot_m: FloatArray) -> None:
+        """Compose one shared correction (yaw ``dyaw_rad`` about ``pivot_m``, then ``shift_m``) into the
+        world <- odometric transform, so the uncorrected (odometric) trajectory can be reported."""
+        c, s = np.cos(dyaw_rad), np.sin(dyaw_rad)
+        rel = self._frame_shift_m - pivot_m
+        turned = np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        self._frame_shift_m = turned + pivot_m + shift_m
+        self._frame_yaw_rad = float(wrap_angle(self._frame_yaw_rad + dyaw_rad))
+
+    def odometric_pose(self, position_m: FloatArray, orientation_wxyz: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """A world pose expressed in the odometric frame: the frame before every shared GPS correction.
+
+        The corrections are rigid motions of all particles with their maps, which no camera measurement
+        sees, so this trajectory is what vision and odometry alone estimate, in the filter's start frame;
+        :func:`arcticnav.localization.smoother.smooth_gps` fuses it with the fixes afterwards.
+        """
+        c, s = np.cos(-self._frame_yaw_rad), np.sin(-self._frame_yaw_rad)
+        rel = np.asarray(position_m, dtype=np.float64) - self._frame_shift_m
+        p = np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1], rel[2]])
+        qz = np.array([np.cos(-0.5 * self._frame_yaw_rad), 0.0, 0.0, np.sin(-0.5 * self._frame_yaw_rad)])
+        return p, quat_multiply(qz, np.asarray(orientation_wxyz, dtype=np.float64))
+
     def _move_rigidly(self, shift_m: FloatArray, dyaw_rad: FloatArray, pivots_m: FloatArray) -> None:
         """Turn each particle and its map by ``dyaw_rad`` (N,) about the world z axis through ``pivots_m``
         (N, 3), then translate both by ``shift_m`` (N, 3). No predicted pixel changes."""
@@ -431,6 +465,7 @@ class ParticleFilter:
             return
         shift, dyaw = self.gps_filter.take_correction()
         self._move_rigidly(shift, dyaw, mean)
+        self._track_frame(shift, dyaw, mean)
 
     def _observe(self, features: Features) -> FloatArray:
         cfg = self.config
@@ -545,6 +580,8 @@ class ParticleFilter:
         rot = 2.0 * dq[:, 1:] * np.sign(dq[:, :1] + 1e-300)
         att_cov = (w[:, None] * rot).T @ rot
         active = float(w @ self.lm_active.sum(axis=1))
+        odo_p, odo_q = self.odometric_pose(mean, q_mean)
+        spread_pos, spread_att = pos_cov, att_cov
         if self.gps_filter is not None:
             pos_cov = pos_cov + self.gps_filter.position_cov_m2
             att_cov = att_cov.copy()
@@ -552,7 +589,8 @@ class ParticleFilter:
         return PoseEstimate(
             t_s=float(t_s), position_m=mean, orientation_wxyz=q_mean, position_cov_m2=pos_cov,
             attitude_cov_rad2=att_cov, ess=ess, active_landmarks=active, associated=float(w @ associated),
-            features=n_features, resampled=False,
+            features=n_features, resampled=False, odometric_position_m=odo_p, odometric_orientation_wxyz=odo_q,
+            spread_position_cov_m2=spread_pos, spread_attitude_cov_rad2=spread_att,
         )
 
     def _resample(self, index: NDArray[np.intp]) -> None:
@@ -833,6 +871,13 @@ def localize(
         position_cov_m2=np.array([e.position_cov_m2 for e in estimates]),
         attitude_cov_rad2=np.array([e.attitude_cov_rad2 for e in estimates]),
     )
+    odometric = Trajectory(
+        t_s=traj.t_s,
+        position_m=np.array([e.odometric_position_m for e in estimates]),
+        orientation_wxyz=np.array([e.odometric_orientation_wxyz for e in estimates]),
+        position_cov_m2=np.array([e.spread_position_cov_m2 for e in estimates]),
+        attitude_cov_rad2=np.array([e.spread_attitude_cov_rad2 for e in estimates]),
+    )
     diagnostics = {
         "ess": np.array([e.ess for e in estimates]),
         "active_landmarks": np.array([e.active_landmarks for e in estimates]),
@@ -847,4 +892,4 @@ def localize(
         "bad_frames": bad,
         "landmarks_created": pf._next_id,
     }
-    return SlamResult(traj, pf.landmark_map(), diagnostics)
+    return SlamResult(traj, pf.landmark_map(), diagnostics, odometric)
