@@ -267,7 +267,7 @@ class LocalizationConfig(_Model):
     )
     calibrate_odometry: bool = Field(
         True, description="estimate the odometric distance scale and yaw-rate scale errors from GPS in the "
-        "shared drift filter and the smoother (beyond the thesis; encoder scale and skid-steer slip)",
+        "smoother (localization/smoother.py; beyond the thesis: encoder scale and skid-steer slip)",
     )
     calib_scale_sigma_frac: float = Field(
         0.05, gt=0, description="prior sigma of the odometric distance scale error [fraction]"
