@@ -229,6 +229,27 @@ class FeatureConfig(_Model):
             raise ValueError(f"FeatureConfig.grid: cells must be >= 1 each, got {self.grid}")
 
 
+class CompassConfig(_Model):
+    """Visual compass: camera rotation between frames from far-field tracks (vision/compass.py)."""
+
+    enabled: bool = Field(True, description="replace the odometry's yaw change by the compass's where it works")
+    scale: float = Field(0.5, gt=0, le=1, description="track in the image downscaled by this factor")
+    margin_px: float = Field(5.0, description="far field: rows above the mount's flat-ground horizon + this [px]")
+    max_corners: int = Field(100, ge=2, description="corners tracked per frame at most")
+    quality: float = Field(0.01, gt=0, lt=1, description="goodFeaturesToTrack quality level")
+    min_distance_px: float = Field(7.0, gt=0, description="corner spacing at full resolution [px]")
+    window_px: int = Field(15, ge=5, description="Lucas-Kanade window [px, tracking frame]")
+    pyramid_levels: int = Field(3, ge=0, description="Lucas-Kanade pyramid levels")
+    threshold_px: float = Field(1.0, gt=0, description="RANSAC inlier threshold [px, full resolution]")
+    ransac_iterations: int = Field(60, ge=1, description="two-point RANSAC samples")
+    min_inliers: int = Field(12, ge=2, description="fewer inliers: no measurement (odometry yaw is used)")
+    sigma_rad: float = Field(0.0005, gt=0, description="yaw-change noise of one compass measurement [rad]")
+    yaw_drift_rad_per_sqrt_m: float = Field(
+        0.002, ge=0, description="heading drift of the odometric frame while the compass works (replaces "
+        "drift_yaw_sigma_rad_per_sqrt_m in the shared drift filter and the smoother) [rad/sqrt(m)]",
+    )
+
+
 class LocalizationConfig(_Model):
     """GPS-fused FastSLAM particle filter with inverse-depth landmarks (thesis 4.3, Algorithms 1-2).
 
@@ -354,6 +375,7 @@ class LocalizationConfig(_Model):
         1.5, gt=0, description="skip the gravity weighting when | |f| - g | exceeds this [m/s^2]"
     )
     features: FeatureConfig = FeatureConfig(max_features=300)
+    compass: CompassConfig = CompassConfig()
 
 
 class MappingConfig(_Model):

@@ -483,11 +483,13 @@ def run_estimator(
         source = stream if stream is not None else open_traverse(traverse_path)
         result = localize(source, cfg, rng=np.random.default_rng(seed))
         traj = result.trajectory
+        compass = result.diagnostics.get("compass")
         if odometric_out is not None:
             save_estimate(odometric_out, result.odometric)
+            np.save(odometric_out.with_suffix(".compass.npy"), np.asarray(compass, dtype=bool))
         if name == "slam_smoothed":
             fixes = [g for f in (frames or load_sensor_frames(traverse_path)) for g in f.gps]
-            traj = fuse_gps(result.odometric, fixes, cfg).smoothed
+            traj = fuse_gps(result.odometric, fixes, cfg, compass=compass).smoothed
         if landmarks_csv is not None:
             from arcticnav.io.trajectory import write_landmarks_csv
 
@@ -705,6 +707,12 @@ def save_estimate(path: Path, trajectory: Trajectory) -> Path:
     return path
 
 
+def load_compass(odometric_path: Path) -> NDArray[np.bool_] | None:
+    """The per-frame visual-compass flags saved beside a SLAM run's odometric trajectory, if any."""
+    path = Path(odometric_path).with_suffix(".compass.npy")
+    return np.load(path) if path.is_file() else None
+
+
 def load_estimate(path: Path) -> Trajectory:
     """A trajectory written by :func:`save_estimate`."""
     with np.load(path) as data:
@@ -828,7 +836,8 @@ def run_localization_eval(
                     t0 = time.perf_counter()
                     cfg = slam_config if slam_config is not None else _slam_config(particles, model)
                     fixes = [g for f in frames for g in f.gps]
-                    traj = fuse_gps(load_estimate(run_dir / "slam_odometric.npz"), fixes, cfg).smoothed
+                    traj = fuse_gps(load_estimate(run_dir / "slam_odometric.npz"), fixes, cfg,
+                                    compass=load_compass(run_dir / "slam_odometric.npz")).smoothed
                     info = {"runtime_s": time.perf_counter() - t0, "smoothed_from": "slam_odometric.npz"}
                     save_estimate(saved, traj)
                     saved.with_suffix(".json").write_text(json.dumps(info, indent=1))
@@ -906,7 +915,7 @@ def gps_monte_carlo(
         for gps_seed in gps_seeds:
             redrawn = list(resimulate_gps(frames, truth, gps_config=gps_config, origin=origin, seed=gps_seed))
             per_seed[str(gps_seed)] = {}
-            odometric: Trajectory | None = None
+            odometric: tuple[Trajectory, Any] | None = None
             for name in estimators:
                 say(f"monte carlo {site}/{model} gps seed {gps_seed}: {name}")
                 try:
@@ -914,7 +923,8 @@ def gps_monte_carlo(
                         from arcticnav.localization.smoother import fuse_gps
 
                         cfg = slam_config if slam_config is not None else _slam_config(particles, model)
-                        traj = fuse_gps(odometric, [g for f in redrawn for g in f.gps], cfg).smoothed
+                        traj = fuse_gps(odometric[0], [g for f in redrawn for g in f.gps], cfg,
+                                        compass=odometric[1]).smoothed
                     else:
                         stream = None
                         if name in ("slam", "slam_smoothed"):
@@ -928,7 +938,7 @@ def gps_monte_carlo(
                                                     slam_config=slam_config, stream=stream, gps_model=model,
                                                     odometric_out=odo_path)
                             if name == "slam":
-                                odometric = load_estimate(odo_path)
+                                odometric = (load_estimate(odo_path), load_compass(odo_path))
                 except Exception as exc:  # noqa: BLE001 - keep the other seeds
                     per_seed[str(gps_seed)][name] = {"error": f"{type(exc).__name__}: {exc}"}
                     continue

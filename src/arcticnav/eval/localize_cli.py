@@ -103,7 +103,7 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
 
     result = localize(frames(), config, rng=np.random.default_rng(seed), on_frame=progress)
     write_tum(out / "trajectory.tum", result.trajectory)
-    smoothed = fuse_gps(result.odometric, fixes, config)
+    smoothed = fuse_gps(result.odometric, fixes, config, compass=result.diagnostics.get("compass"))
     write_tum(out / "trajectory_smoothed.tum", smoothed.smoothed)
     write_landmarks_csv(out / "landmarks.csv", result.landmarks)
     gps_xy = np.array(gps).reshape(-1, 2)
@@ -118,6 +118,7 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
         "particles": config.particles,
         "gps_sigma_rated_m": config.gps_sigma_rated_m,
         "filter_ms_per_frame_median": float(np.median(ms)) if ms.size else None,
+        "compass_frames_fraction": float(np.mean(result.diagnostics["compass"])) if len(result.trajectory) else 0.0,
         "initial_yaw_deg": float(np.degrees(result.diagnostics.get("initial_yaw_rad", float("nan")))),
         "odometry_scale_error_frac": smoothed.scale_error,
         "odometry_yaw_scale_error_frac": smoothed.yaw_scale_error,

@@ -101,8 +101,9 @@ class GpsOffsetFilter:
         self.white_sigma_m = white_sigma_m
         self.sigma_rated_m = sigma_rated_m
 
-    def predict(self, displacement_m: FloatArray, dt_s: float) -> None:
-        """Propagate over a mean particle displacement (3,) [m] and ``dt_s`` [s]."""
+    def predict(self, displacement_m: FloatArray, dt_s: float, *, yaw_drift_rad_per_m: float | None = None) -> None:
+        """Propagate over a mean particle displacement (3,) [m] and ``dt_s`` [s]; ``yaw_drift_rad_per_m``
+        replaces the heading random walk for this step (e.g. while the visual compass measures the turn)."""
         d = np.asarray(displacement_m, dtype=np.float64)
         dim = len(self.mean)
         f = np.eye(dim)
@@ -111,7 +112,7 @@ class GpsOffsetFilter:
         q = np.zeros((dim, dim))
         s_t = max(self.drift_frac * np.sqrt(dist), self.drift_min_m)
         q[:3, :3] = np.diag([s_t**2, s_t**2, (0.5 * s_t) ** 2])
-        q[3, 3] = self.yaw_drift**2 * dist
+        q[3, 3] = (self.yaw_drift if yaw_drift_rad_per_m is None else yaw_drift_rad_per_m) ** 2 * dist
         if self.biased:
             a = np.exp(-max(dt_s, 0.0) / self.bias_tau_s)
             f[4:, 4:] *= a

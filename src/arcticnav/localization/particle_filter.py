@@ -41,7 +41,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.config import LocalizationConfig
+from arcticnav.config import CompassConfig, LocalizationConfig
 from arcticnav.geometry import quat_from_euler, quat_multiply, quat_to_matrix, wrap_angle
 from arcticnav.localization.association import (
     DEFAULT_MAX_DISTANCE,
@@ -73,6 +73,7 @@ from arcticnav.types import (
     Trajectory,
     VelocityCommand,
 )
+from arcticnav.vision import compass
 from arcticnav.vision.features import Features, detect_features
 
 FloatArray = NDArray[np.float64]
@@ -310,11 +311,15 @@ class ParticleFilter:
 
     # ---- one frame --------------------------------------------------------------------------------
 
-    def step(self, frame: Frame, features: Features | None) -> PoseEstimate:
-        """Run Algorithm 1 for one camera frame (its image is not read; ``features`` are its features)."""
+    def step(self, frame: Frame, features: Features | None, compass_yaw_rad: float | None = None) -> PoseEstimate:
+        """Run Algorithm 1 for one camera frame (its image is not read; ``features`` are its features).
+
+        ``compass_yaw_rad``: the body yaw change since the previous frame measured by the visual compass
+        (:mod:`arcticnav.vision.compass`); it replaces the odometry's yaw change in the motion model.
+        """
         cfg = self.config
         # 1. motion model (eqs 35-38)
-        self._predict(frame)
+        self._predict(frame, compass_yaw_rad)
         # 2. accelerometer gravity direction weighting (beyond the thesis)
         if cfg.accelerometer:
             self._weight_gravity(frame)
@@ -345,7 +350,7 @@ class ParticleFilter:
         self._frame_count += 1
         return replace(estimate, resampled=bool(resampled), vision_exponent=self._vision_exponent)
 
-    def _predict(self, frame: Frame) -> None:
+    def _predict(self, frame: Frame, compass_yaw_rad: float | None = None) -> None:
         cfg = self.config
         odo = odometry_increment(self._last_odometry, frame.odometry)
         cmd = command_increment(self._last_command, frame.commands, frame.t_s)
@@ -357,21 +362,29 @@ class ParticleFilter:
             self._last_command = usable_commands[-1]
         first, second = (odo, cmd) if cfg.motion_source == "odometry" else (cmd, odo)
         increment = first or second or MotionIncrement(0.0, 0.0, max(frame.t_s - self._t_s, 0.0))
+        noise = self._noise
+        yaw_drift = None
+        if compass_yaw_rad is not None and np.isfinite(compass_yaw_rad):
+            # the camera measured the turn: its noise replaces the odometry's yaw-rate noise and slip
+            increment = replace(increment, yaw_change_rad=float(compass_yaw_rad))
+            noise = replace(noise, sigma_w_radps=cfg.compass.sigma_rad / max(increment.dt_s, 1e-3), sigma_w_frac=0.0)
+            yaw_drift = cfg.compass.yaw_drift_rad_per_sqrt_m
         if self._noise.scale_walk_frac > 0:
             self.odometry_scale = self.odometry_scale + self._noise.scale_walk_frac * self._rng.standard_normal(
                 cfg.particles
             )
         before = self.weights() @ self.positions_m
         self.positions_m, self.orientations_wxyz = sample_motion(
-            self.positions_m, self.orientations_wxyz, increment, self._noise, self._rng,
+            self.positions_m, self.orientations_wxyz, increment, noise, self._rng,
             odometry_scale=self.odometry_scale,
         )
         if self.gps_filter is not None:
-            self.gps_filter.predict(self.weights() @ self.positions_m - before, frame.t_s - self._t_s)
+            self.gps_filter.predict(self.weights() @ self.positions_m - before, frame.t_s - self._t_s,
+                                    yaw_drift_rad_per_m=yaw_drift)
         else:
-            self._gauge_jitter(abs(increment.distance_m))
+            self._gauge_jitter(abs(increment.distance_m), yaw_drift)
 
-    def _gauge_jitter(self, distance_m: float) -> None:
+    def _gauge_jitter(self, distance_m: float, yaw_drift_rad_per_sqrt_m: float | None = None) -> None:
         """Move each particle *with its map* by a small random rigid transform (beyond the thesis).
 
         A translation, or a yaw about the particle, applied to a particle's pose and all its landmarks
@@ -383,7 +396,8 @@ class ParticleFilter:
         cfg = self.config
         n = cfg.particles
         sigma_t = max(cfg.drift_sigma_m_per_sqrt_m * np.sqrt(distance_m), cfg.drift_sigma_min_m)
-        sigma_yaw = cfg.drift_yaw_sigma_rad_per_sqrt_m * np.sqrt(distance_m)
+        drift = cfg.drift_yaw_sigma_rad_per_sqrt_m if yaw_drift_rad_per_sqrt_m is None else yaw_drift_rad_per_sqrt_m
+        sigma_yaw = drift * np.sqrt(distance_m)
         if sigma_t <= 0 and sigma_yaw <= 0:
             return
         shift = sigma_t * self._rng.standard_normal((n, 3)) * np.array([1.0, 1.0, 0.5])
@@ -760,6 +774,33 @@ def _features_of(frame: Frame, config: LocalizationConfig) -> Features | None:
         return None
 
 
+class _Compass:
+    """The visual compass over a frame stream: the yaw change since the previous frame, or None (first
+    frame, compass disabled, unreadable image, too few far-field tracks)."""
+
+    def __init__(self, config: CompassConfig) -> None:
+        self.config = config
+        self._previous: NDArray[np.uint8] | None = None
+        self.ms: list[float] = []
+
+    def yaw_change(self, frame: Frame) -> float | None:
+        if not self.config.enabled:
+            return None
+        t = time.perf_counter()
+        try:
+            grey = compass.prepare(frame.image, self.config)
+        except ValueError:
+            self._previous = None
+            return None
+        earlier, self._previous = self._previous, grey
+        if earlier is None or earlier.shape != grey.shape:
+            return None
+        rows = compass.far_field_rows(frame.camera, frame.camera_in_base, self.config.margin_px)
+        result = compass.relative_rotation(earlier, grey, frame.camera, rows, self.config)
+        self.ms.append(1e3 * (time.perf_counter() - t))
+        return compass.body_yaw_change(result.rotation, frame.camera_in_base) if result.ok else None
+
+
 def _light(frame: Frame) -> Frame:
     """The frame without its image (buffered frames keep only sensors and features)."""
     return replace(frame, image=np.zeros((1, 1, 3), dtype=np.uint8))
@@ -787,7 +828,8 @@ def localize(
     A frame whose image cannot be read gets no visual update (counted in ``bad_frames``).
     """
     detect = features_of or (lambda f: _features_of(f, config))
-    buffer: list[tuple[Frame, Features | None]] = []
+    visual_compass = _Compass(config.compass)
+    buffer: list[tuple[Frame, Features | None, float | None]] = []
     odometry: list[Odometry] = []
     fixes: list[GpsFix] = []
     imu: list[FloatArray] = []
@@ -801,10 +843,13 @@ def localize(
     init_frames = 0
     init_state: InitialState | None = None
 
-    def run(frame: Frame, feats: Features | None) -> None:
+    used_compass: list[bool] = []
+
+    def run(frame: Frame, feats: Features | None, yaw: float | None) -> None:
         t = time.perf_counter()
-        estimates.append(pf.step(frame, feats))
+        estimates.append(pf.step(frame, feats, yaw))
         ms.append(1e3 * (time.perf_counter() - t))
+        used_compass.append(yaw is not None)
 
     def start(first: Frame) -> ParticleFilter:
         roll_pitch = attitude_from_gravity(np.mean(imu[: max(1, min(len(imu), 10))], axis=0)) if imu else (0.0, 0.0)
@@ -835,8 +880,9 @@ def localize(
         feats = detect(frame)
         if feats is None:
             bad += 1
+        yaw = visual_compass.yaw_change(frame)
         if pf is None:
-            buffer.append((_light(frame), feats))
+            buffer.append((_light(frame), feats, yaw))
             odometry.extend(frame.odometry)
             fixes.extend(f for f in frame.gps if usable(f))
             imu.extend(s.linear_acceleration_mps2 for s in frame.imu if np.all(np.isfinite(s.linear_acceleration_mps2)))
@@ -850,18 +896,18 @@ def localize(
             if ready:
                 pf = start(buffer[0][0])
                 init_frames = len(buffer)
-                for f, fe in buffer:
-                    run(f, fe)
+                for f, fe, y in buffer:
+                    run(f, fe, y)
                 buffer = []
         else:
-            run(frame, feats)
+            run(frame, feats, yaw)
         if on_frame is not None:
             on_frame(frame.index)
     if pf is None and buffer:
         pf = start(buffer[0][0])
         init_frames = len(buffer)
-        for f, fe in buffer:
-            run(f, fe)
+        for f, fe, y in buffer:
+            run(f, fe, y)
     if pf is None:
         raise ValueError("localize: the frame stream is empty")
     traj = Trajectory(
@@ -886,6 +932,8 @@ def localize(
         "resampled": np.array([e.resampled for e in estimates]),
         "vision_exponent": np.array([e.vision_exponent for e in estimates]),
         "ms_per_frame": np.array(ms),
+        "compass": np.array(used_compass),
+        "compass_ms_per_frame": np.array(visual_compass.ms),
         "initial_yaw_rad": init_state.yaw_rad,
         "initial_yaw_sigma_rad": init_state.yaw_sigma_rad,
         "init_frames": init_frames,

@@ -96,7 +96,7 @@ def _odometric_at(odometric: Trajectory, t_s: float) -> FloatArray:
 
 def fuse_gps(
     odometric: Trajectory, fixes: Iterable[GpsFix], config: LocalizationConfig, *, iterations: int = 3,
-    initial_yaw_sigma_rad: float = 0.3,
+    initial_yaw_sigma_rad: float = 0.3, compass: NDArray[np.bool_] | None = None,
 ) -> GpsFusion:
     """Fuse an odometric trajectory with GPS fixes: causal EKF and iterated RTS smoother.
 
@@ -111,6 +111,9 @@ def fuse_gps(
         ``gps_sigma_rated_m``, ``gps_error_model``, ``gps_markov_tau_s`` and ``gps_white_sigma_m``
     iterations : passes; the first is the extended filter and smoother, each further one relinearises
         about the previous smoothed estimate
+    compass : (N,) bool, frames whose yaw change the visual compass measured
+        (``SlamResult.diagnostics["compass"]``): the step into them drifts in heading by
+        ``config.compass.yaw_drift_rad_per_sqrt_m`` instead of ``drift_yaw_sigma_rad_per_sqrt_m``
     """
     t = np.asarray(odometric.t_s, dtype=np.float64)
     v = np.asarray(odometric.position_m, dtype=np.float64)
@@ -122,11 +125,18 @@ def fuse_gps(
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     per_frame = _assign_fixes(t, fixes)
+    yaw_drift = np.full(k_count, config.drift_yaw_sigma_rad_per_sqrt_m)
+    if compass is not None:
+        measured = np.asarray(compass, dtype=bool)
+        if measured.shape != (k_count,):
+            raise ValueError(f"fuse_gps: compass must be ({k_count},) bool, got {measured.shape}")
+        yaw_drift[measured] = config.compass.yaw_drift_rad_per_sqrt_m
     layout = _Layout(config.calibrate_odometry, config.gps_error_model == "markov")
     yaw = np.unwrap(np.array([quat_to_euler(q)[2] for q in odometric.orientation_wxyz]))
     lin: FloatArray | None = None
     for _ in range(iterations):
-        passes = _forward(t, v, np.diff(yaw), per_frame, config, layout, lin, initial_yaw_sigma_rad, odometric)
+        passes = _forward(t, v, np.diff(yaw), yaw_drift, per_frame, config, layout, lin, initial_yaw_sigma_rad,
+                          odometric)
         means, covs, pred_means, pred_covs, jacobians, log_lik = passes
         smooth_m, smooth_p = _rts(means, covs, pred_means, pred_covs, jacobians)
         lin = smooth_m
@@ -165,7 +175,8 @@ class _Layout:
 
 
 def _forward(
-    t: FloatArray, v: FloatArray, dyaw: FloatArray, per_frame: list[list[GpsFix]], config: LocalizationConfig,
+    t: FloatArray, v: FloatArray, dyaw: FloatArray, yaw_drift: FloatArray, per_frame: list[list[GpsFix]],
+    config: LocalizationConfig,
     layout: _Layout, lin: FloatArray | None, yaw_sigma0: float, odometric: Trajectory,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, float]:
     """Extended Kalman filter over the frames, linearised at ``lin`` (None: at the running estimate);
@@ -204,7 +215,7 @@ def _forward(
             pred[:3] = m[:3] + (1.0 + s0) * (_rot(th) @ d) + f[:3, 3] * (m[3] - th)
             s_t = max(config.drift_sigma_m_per_sqrt_m * np.sqrt(dist), config.drift_sigma_min_m)
             q[:3, :3] = np.diag([s_t**2, s_t**2, (0.5 * s_t) ** 2])
-            q[3, 3] = config.drift_yaw_sigma_rad_per_sqrt_m**2 * dist
+            q[3, 3] = yaw_drift[k] ** 2 * dist
             if layout.calibrate:
                 f[:3, layout.scale] = _rot(th) @ d
                 pred[:3] += f[:3, layout.scale] * (m[layout.scale] - s0)
