@@ -25,7 +25,9 @@ most ``work_width_px`` columns (240 in ground mode, 160 in sky mode: the horizon
 and the chosen horizon is then refined at full resolution (:func:`refine_rows`);
 the normalisation constant ``alpha`` of eqs 12-13 is ``1 / (sqrt(3) * (p99 - p1))`` of the image
 intensity, so the colour weights adapt to the contrast of the frame (white-out included) instead of to
-the full 0-255 range; the Gaussian kernel of eq 16 is unnormalised (peak 1).
+the full 0-255 range; the Gaussian kernel of eq 16 is unnormalised (peak 1). With a pose in ground
+mode a second edge pass adds long, faint edges near the predicted horizon (step 2b), and the refined
+line is moved below a thin extremal line at the boundary (:func:`_line_skip`).
 
 Speed (docs/roi.md "Timing"): the hot path uses bit-exact replacements of a few library calls
 (:func:`gaussian_blur_u8`, :func:`resize_area_u8`, :func:`percentile_int`, :func:`percentile_float`)
@@ -36,6 +38,7 @@ Everything here is pure: arrays in, new arrays out, no I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -43,7 +46,6 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.geometry import quat_to_matrix
 from arcticnav.types import CameraModel, Pose
 from arcticnav.vision.enhance import check_image, clahe, to_gray
 
@@ -148,15 +150,25 @@ def predicted_horizon_rows(
     sx, sy = w / camera.width_px, h / camera.height_px
     fx, fy = camera.fx_px * sx, camera.fy_px * sy
     cx, cy = (camera.cx_px + 0.5) * sx - 0.5, (camera.cy_px + 0.5) * sy - 0.5
-    r = quat_to_matrix(pose.orientation_wxyz)
-    if abs(r[2, 1]) < 1e-3:
+    r20, r21, r22 = _gravity_row(pose.orientation_wxyz)
+    if abs(r21) < 1e-3:
         return None
     xn = (np.arange(w, dtype=np.float64) - cx) / fx
-    yn = -(r[2, 0] * xn + r[2, 2]) / r[2, 1]
+    yn = -(r20 * xn + r22) / r21
     # Which side is ground: the side where rays point down (world z < 0 below the line iff r21 < 0).
-    if r[2, 1] > 0:  # camera upside down: the "ground" lies above the line; not a horizon we can use
+    if r21 > 0:  # camera upside down: the "ground" lies above the line; not a horizon we can use
         return None
     return cy + fy * yn + 0.5
+
+
+def _gravity_row(q_wxyz) -> tuple[float, float, float]:
+    """Bottom row ``R[2, :]`` of :func:`arcticnav.geometry.quat_to_matrix` (the world z axis in the
+    camera frame), in Python floats with the same operations in the same order, so equal to the last
+    bit, without the ~40 us of NumPy calls of the general function."""
+    w, x, y, z = (float(v) for v in np.asarray(q_wxyz, dtype=np.float64).reshape(4))
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    return 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
 
 
 def mask_from_rows(rows: NDArray[np.float64], height_px: int) -> NDArray[np.bool_]:
@@ -192,17 +204,41 @@ def seed_region_mask(
     (H, W) bool, True inside the trapezoid (at least one pixel).
     """
     h, w = int(height_px), int(width_px)
-    rows = np.arange(h, dtype=np.float64)[:, None]
-    cols = np.arange(w, dtype=np.float64)[None, :]
-    top = h * (1.0 - height_frac)
-    t = _clip((rows - top) / max(h * height_frac, 1e-9), 0.0, 1.0)  # 0 at the top edge, 1 at the bottom
-    half = 0.5 * w * (top_frac + (bottom_frac - top_frac) * t)
-    inside = rows[:, 0] >= top  # a suffix of the rows: only those need the width test
+    r0, suffix = _seed_rows(h, w, height_frac=height_frac, bottom_frac=bottom_frac, top_frac=top_frac)
     mask = np.zeros((h, w), dtype=bool)
-    mask[inside] = np.abs(cols - (w - 1) / 2.0) <= half[inside]
+    mask[r0:] = suffix
     if not mask.any():
         mask[h - 1, w // 2] = True
     return mask
+
+
+def _seed_rows(h: int, w: int, *, height_frac: float = 0.2, bottom_frac: float = 0.8, top_frac: float = 0.4
+               ) -> tuple[int, NDArray[np.bool_]]:
+    """The rows of :func:`seed_region_mask` that hold the trapezoid: first row ``r0`` and the
+    (H - r0, W) mask of rows ``r0..H-1`` (possibly empty)."""
+    top = h * (1.0 - height_frac)
+    rows = np.arange(h, dtype=np.float64)
+    r0 = int(np.searchsorted(rows, top, side="left"))  # rows >= top: a suffix of the rows
+    rows = rows[r0:, None]
+    cols = np.arange(w, dtype=np.float64)[None, :]
+    t = _clip((rows - top) / max(h * height_frac, 1e-9), 0.0, 1.0)  # 0 at the top edge, 1 at the bottom
+    half = 0.5 * w * (top_frac + (bottom_frac - top_frac) * t)
+    return r0, np.abs(cols - (w - 1) / 2.0) <= half
+
+
+def _seed_statistics_default(gray: NDArray[np.uint8]) -> dict[str, float]:
+    """:func:`seed_statistics` of the default :func:`seed_region_mask`, without building the full mask
+    (the histogram does not depend on the pixel order; same result to the last bit)."""
+    h, w = gray.shape
+    r0, suffix = _seed_rows(h, w)
+    values = gray[r0:][suffix]
+    if values.size == 0:
+        values = gray[h - 1:h, w // 2]
+    hist = np.bincount(values.ravel(), minlength=256).astype(np.float64)
+    cdf = np.cumsum(hist) / max(hist.sum(), 1.0)
+    return {"p2_5": float(np.searchsorted(cdf, 0.025)), "q1": float(np.searchsorted(cdf, 0.25)),
+            "median": float(np.searchsorted(cdf, 0.5)), "q3": float(np.searchsorted(cdf, 0.75)),
+            "p97_5": float(np.searchsorted(cdf, 0.975))}
 
 
 def seed_statistics(gray: NDArray[np.uint8], seed: NDArray[np.bool_]) -> dict[str, float]:
@@ -264,6 +300,7 @@ def gaussian_blur_u8(image: NDArray[np.uint8], sigma_x: float, sigma_y: float) -
     return np.floor(acc, out=acc).astype(np.uint8)
 
 
+@numba.njit(cache=True)
 def _area_taps(n_in: int, n_out: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32], int]:
     """Tap tables of an area (box) downscale of one axis from ``n_in`` to ``n_out`` pixels.
 
@@ -271,22 +308,40 @@ def _area_taps(n_in: int, n_out: int) -> tuple[NDArray[np.int64], NDArray[np.int
     output pixels; within a block, output ``o`` overlaps input ``i`` by an integer number of units
     (an input pixel is ``q`` units, an output pixel ``p``). Returns per output pixel its first input
     pixel, its tap count and its integer tap weights (padded with zeros; each row sums to ``p``), and
-    ``p``.
+    ``p``. (numba: the NumPy version cost ~25 us a call, more than a tenth of the resize.)
     """
-    g = int(np.gcd(n_in, n_out))
+    a, b = n_in, n_out
+    while b:
+        a, b = b, a % b
+    g = a
     p, q = n_in // g, n_out // g
-    i = np.arange(p)
-    o = np.arange(q)[:, None]
-    overlap = np.maximum(np.minimum((i + 1) * q, (o + 1) * p) - np.maximum(i * q, o * p), 0)  # (q, p)
-    nonzero = overlap > 0
-    first_blk = np.argmax(nonzero, axis=1)
-    count_blk = nonzero.sum(axis=1)
-    k = int(count_blk.max())
-    taps_blk = np.zeros((q, k), np.float32)
-    for o in range(q):  # q is small (3 for 640 -> 240)
-        taps_blk[o, : count_blk[o]] = overlap[o, first_blk[o]: first_blk[o] + count_blk[o]]
-    first = (np.arange(g)[:, None] * p + first_blk[None, :]).ravel()
-    return first, np.tile(count_blk, g), np.tile(taps_blk, (g, 1)), p
+    first_blk = np.zeros(q, np.int64)
+    count_blk = np.zeros(q, np.int64)
+    for o in range(q):
+        found = False
+        for i in range(p):
+            ov = min((i + 1) * q, (o + 1) * p) - max(i * q, o * p)
+            if ov > 0:
+                if not found:
+                    first_blk[o] = i
+                    found = True
+                count_blk[o] += 1
+    k = 1
+    for o in range(q):
+        k = max(k, count_blk[o])
+    first = np.empty(g * q, np.int64)
+    count = np.empty(g * q, np.int64)
+    taps = np.zeros((g * q, k), np.float32)
+    for o in range(q):
+        for c in range(count_blk[o]):
+            i = first_blk[o] + c
+            ov = min((i + 1) * q, (o + 1) * p) - max(i * q, o * p)
+            for blk in range(g):
+                taps[blk * q + o, c] = ov
+        for blk in range(g):
+            first[blk * q + o] = blk * p + first_blk[o]
+            count[blk * q + o] = count_blk[o]
+    return first, count, taps, p
 
 
 @numba.njit(cache=True)
@@ -394,29 +449,45 @@ def percentile_float(values: NDArray[np.floating], q: float) -> np.floating:
 
 
 def _candidate_segments(gray: NDArray[np.uint8], *, min_length_px: float, rdp_epsilon_px: float,
-                        max_slope: float, canny_percentile: float, blur_sigma_px: tuple[float, float]
-                        ) -> NDArray[np.float64]:
+                        max_slope: float, canny_percentile: float, blur_sigma_px: tuple[float, float],
+                        gradients_out: list | None = None) -> NDArray[np.float64]:
     """Canny edges -> RDP piecewise-linear pieces -> (S, 4) segments ``x1 <= x2`` of a minimum length.
 
     The smoothing before the gradient is anisotropic (``blur_sigma_px = (sigma_x, sigma_y)``): wider
     along rows, so that snow grain (short, random orientation) loses more contrast than a horizon
     (long, near horizontal). Canny's high threshold is a percentile of the gradient magnitude, so the
-    detector adapts to the frame's contrast (white-out included).
+    detector adapts to the frame's contrast (white-out included). With ``gradients_out`` (a list) the
+    Sobel derivatives and the subsampled magnitude are appended to it as ``(dx, dy, mag)`` for
+    :func:`_long_faint_segments`.
     """
     blurred = gaussian_blur_u8(gray, blur_sigma_px[0], blur_sigma_px[1])
     dx = cv2.Sobel(blurred, cv2.CV_16S, 1, 0, ksize=3)
     dy = cv2.Sobel(blurred, cv2.CV_16S, 0, 1, ksize=3)
     mag = np.abs(dx[::3, ::3]).astype(np.int32) + np.abs(dy[::3, ::3])
+    if gradients_out is not None:
+        gradients_out.append((dx, dy, mag))
     high = max(percentile_int(mag.ravel(), canny_percentile), 8.0)
     edges = cv2.Canny(dx, dy, 0.4 * high, high, L2gradient=False)
+    return _segments_from_edges(edges, min_length_px=min_length_px, rdp_epsilon_px=rdp_epsilon_px,
+                                max_slope=max_slope, size=int(max(gray.shape)))
+
+
+def _segments_from_edges(edges: NDArray[np.uint8], *, min_length_px: float, rdp_epsilon_px: float,
+                         max_slope: float, size: int, row_offset: int = 0) -> NDArray[np.float64]:
+    """Edge map -> contours -> RDP pieces -> (S, 4) segments ``x1 <= x2`` at least ``min_length_px``
+    long and at most ``max_slope`` steep, without duplicates; rows shifted by ``row_offset``."""
     contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-    polys = [cv2.approxPolyDP(c, rdp_epsilon_px, False) for c in contours if len(c) >= 2 * min_length_px]
-    pieces = [p.reshape(-1, 2) for p in polys if len(p) >= 2]
-    if not pieces:
+    min_points = 2 * min_length_px
+    polys = [cv2.approxPolyDP(c, rdp_epsilon_px, False) for c in contours if len(c) >= min_points]
+    polys = [p for p in polys if len(p) >= 2]  # (n, 1, 2) int32 each
+    if not polys:
         return np.zeros((0, 4))
-    points = np.concatenate(pieces).astype(np.float64)
+    lengths = np.fromiter(map(len, polys), np.int64, len(polys))
+    points = np.concatenate(polys).reshape(-1, 2).astype(np.float64)
+    if row_offset:
+        points[:, 1] += row_offset
     first_of_piece = np.zeros(len(points), dtype=bool)
-    first_of_piece[np.cumsum([0] + [len(p) for p in pieces[:-1]])] = True
+    first_of_piece[np.cumsum(lengths) - lengths] = True
     last_of_piece = np.roll(first_of_piece, -1)
     seg = np.hstack([points[~last_of_piece], points[~first_of_piece]])
     swap = seg[:, 0] > seg[:, 2]
@@ -427,10 +498,35 @@ def _candidate_segments(gray: NDArray[np.uint8], *, min_length_px: float, rdp_ep
     # findContours walks each thin edge out and back: drop the duplicates (integer corners; one int64
     # key per segment orders like the rows, and a 1-D unique is much faster than ``axis=0``).
     corners = np.round(seg).astype(np.int64)
-    base = int(max(gray.shape)) + 1
+    base = size + 1
     key = ((corners[:, 0] * base + corners[:, 1]) * base + corners[:, 2]) * base + corners[:, 3]
     _, first = np.unique(key, return_index=True)
     return seg[np.sort(first)]
+
+
+def _long_faint_segments(gradients: tuple[NDArray[np.int16], NDArray[np.int16], NDArray[np.int32]],
+                         predicted_rows: NDArray[np.float64], *, band_px: float, percentile: float,
+                         min_length_px: float, rdp_epsilon_px: float, max_slope: float
+                         ) -> NDArray[np.float64]:
+    """Long, faint edges near the predicted horizon: the second edge pass of HL (docs/roi.md, 2b).
+
+    Canny on the first pass's Sobel derivatives, with the high threshold at ``percentile`` of the
+    gradient magnitude (never below the first pass's floor of 8, about a 2-grey-level step), only in
+    the rows within ``band_px`` of the predicted horizon, and only pieces at least ``min_length_px``
+    long. In a frame with high-contrast rock, the first pass's adaptive threshold drops the faint
+    but long boundary where flat snow ends against distant snow or fog; this pass gives it back as a
+    candidate, and eqs 11-16 weigh it like any other.
+    """
+    dx, dy, mag = gradients
+    h = dx.shape[0]
+    r0 = max(0, int(np.floor(float(predicted_rows.min()) - band_px)))
+    r1 = min(h, int(np.ceil(float(predicted_rows.max()) + band_px)) + 1)
+    if r1 - r0 < 3:
+        return np.zeros((0, 4))
+    high = max(percentile_int(mag.ravel(), percentile), 8.0)
+    edges = cv2.Canny(dx[r0:r1], dy[r0:r1], 0.4 * high, high, L2gradient=False)
+    return _segments_from_edges(edges, min_length_px=min_length_px, rdp_epsilon_px=rdp_epsilon_px,
+                                max_slope=max_slope, size=int(max(dx.shape)), row_offset=r0)
 
 
 @numba.njit(cache=True)
@@ -449,17 +545,45 @@ def _band_quartiles(gray: NDArray[np.uint8], xi: NDArray[np.int64], ys: NDArray[
     out = np.empty((s, ranks.shape[0]), np.int64)
     counts = np.zeros(256, np.int64)  # a histogram per band: uint8 order statistics without sorting
     for i in range(s):
+        lo, hi = 255, 0  # the band's range: the walk starts at its minimum, the reset clears only it
         for j in range(n):
             for k in range(m):
                 y = min(max(np.rint(ys[i, j] + sign * offsets[k]), 0.0), h - 1.0)
-                counts[gray[int(y), xi[i, j]]] += 1
-        level, below = 0, counts[0]  # below = number of band pixels <= level
+                v = gray[int(y), xi[i, j]]
+                counts[v] += 1
+                lo = min(lo, v)
+                hi = max(hi, v)
+        level, below = lo, counts[lo]  # below = number of band pixels <= level
         for r in range(ranks.shape[0]):  # ranks ascending
             while below <= ranks[r]:
                 level += 1
                 below += counts[level]
             out[i, r] = level
-        counts[:] = 0
+        counts[lo:hi + 1] = 0
+    return out
+
+
+@numba.njit(cache=True)
+def _column_share(gray: NDArray[np.uint8], q1: float, q3: float, xi: NDArray[np.int64], yi: NDArray[np.int64]
+                  ) -> NDArray[np.float64]:
+    """Eqs 14-15 per segment: the share of pixels ``A = Q1 < I < Q3`` among all pixels from each sample
+    ``(yi[i, j], xi[i, j])`` down to the bottom row, over the segment's samples (integer counts, so the
+    same to the last bit as the NumPy column-cumsum form it replaces)."""
+    h, w = gray.shape
+    below = np.zeros((h + 1, w), np.int32)  # below[y, x] = number of A pixels in rows >= y of column x
+    for y in range(h - 1, -1, -1):
+        for x in range(w):
+            v = gray[y, x]
+            below[y, x] = below[y + 1, x] + (1 if (v > q1 and v < q3) else 0)
+    s, n = xi.shape
+    out = np.empty(s, np.float64)
+    for i in range(s):
+        count = 0
+        total = 0
+        for j in range(n):
+            count += below[yi[i, j], xi[i, j]]
+            total += h - yi[i, j]
+        out[i] = count / max(total, 1)
     return out
 
 
@@ -519,14 +643,8 @@ def candidate_weights(
     w_above = _clip(alpha * np.linalg.norm(q_u - q_s, axis=1), 0.0, 1.0)
 
     # eqs 14-15: share of seed-coloured pixels between the segment and the bottom of the image.
-    a = (gray > seed_stats["q1"]) & (gray < seed_stats["q3"])
-    column_a = np.zeros((h + 1, w), np.int32)  # column_a[y, x] = sum of A over rows < y
-    np.cumsum(a, axis=0, dtype=np.int32, out=column_a[1:])
     yi = _clip(np.ceil(ys).astype(np.int64), 0, h - 1)
-    below_count = column_a[h][xi] - column_a[yi, xi]  # sum of A over rows >= y
-    count = below_count.sum(axis=1)
-    total = (h - yi).sum(axis=1)
-    w_column = count / np.maximum(total, 1)
+    w_column = _column_share(gray_c, float(seed_stats["q1"]), float(seed_stats["q3"]), xi, yi)
 
     # eq 16: Gaussian kernel on the distance to the predicted horizon (first ground row - 0.5 = line).
     y_est = predicted_rows[xi] - 0.5
@@ -625,35 +743,35 @@ def _dp_path(score: NDArray[np.float32], max_step: int, step_cost: float) -> NDA
     changes by at most ``max_step`` between neighbouring columns, paying ``step_cost`` per unit of change
     (Viterbi / dynamic programming, O(B W max_step))."""
     nb, nw = score.shape
-    acc = np.empty((nb, nw), np.float32)
-    back = np.zeros((nb, nw), np.int32)
+    acc = np.empty((nw, nb), np.float32)  # column-major in the band: the inner loops read contiguously
+    back = np.zeros((nw, nb), np.int32)
     for b in range(nb):
-        acc[b, 0] = score[b, 0]
+        acc[0, b] = score[b, 0]
     for x in range(1, nw):
         for b in range(nb):
             best = -1e30
             arg = b
             for k in range(max(0, b - max_step), min(nb, b + max_step + 1)):  # ascending, as d = k - b
-                v = acc[k, x - 1] - step_cost * abs(k - b)
+                v = acc[x - 1, k] - step_cost * abs(k - b)
                 if v > best:
                     best = v
                     arg = k
-            acc[b, x] = best + score[b, x]
-            back[b, x] = arg
+            acc[x, b] = best + score[b, x]
+            back[x, b] = arg
     path = np.empty(nw, np.int64)
     best = -1e30
     for b in range(nb):
-        if acc[b, nw - 1] > best:
-            best = acc[b, nw - 1]
+        if acc[nw - 1, b] > best:
+            best = acc[nw - 1, b]
             path[nw - 1] = b
     for x in range(nw - 1, 0, -1):
-        path[x - 1] = back[path[x], x]
+        path[x - 1] = back[x, path[x]]
     return path
 
 
 def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px: int, max_step: int = 2,
-                step_cost: float = 0.15, offset_cost: float = 0.3, smooth_px: float = 2.0
-                ) -> NDArray[np.float64]:
+                step_cost: float = 0.15, offset_cost: float = 0.3, smooth_px: float = 2.0,
+                line_px: int = 0, line_tol: float = 2.0) -> NDArray[np.float64]:
     """Snap a coarse horizon to the strongest vertical step edge in a band around it, at full resolution.
 
     Per column ``x`` and offset ``o`` in ``[-radius_px, radius_px]`` the step response at the boundary
@@ -664,7 +782,10 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     of that polarity, normalised by its 95th percentile and clipped to [0, 1], minus ``offset_cost`` x
     ``|o| / radius_px`` (a weak pull to the coarse line where there is no edge, as in white-out); a
     dynamic programme then finds the best path whose offset changes by at most ``max_step`` px per column
-    at ``step_cost`` per px. Returns refined rows (first row below the boundary), integer-valued floats.
+    at ``step_cost`` per px. With ``line_px > 0`` the boundary then moves down over up to ``line_px``
+    rows of a thin extremal line (:func:`_line_skip`, tolerance ``line_tol``) where the ramp walk did
+    not move it.
+    Returns refined rows (first row below the boundary), integer-valued floats.
     """
     h, w = gray.shape
     if h < 8 or w < 2 or radius_px < 1:
@@ -691,8 +812,54 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     score -= offset_cost * (np.abs(np.arange(-radius_px, radius_px + 1, dtype=np.float32)) / radius_px)[:, None]
     path = _dp_path(np.ascontiguousarray(score, dtype=np.float32), int(max_step), float(step_cost))
     k = path + pad  # band index of the first row below the steepest step
-    return _clip(base + path - radius_px + _ramp_shift(raw, k, cols, walk_px=pad - 4), 0, h - 1
-                   ).astype(np.float64)
+    shift = _ramp_shift(raw, k, cols, walk_px=pad - 4)
+    if line_px > 0:
+        shift = shift + _line_skip(raw, k, cols, max_px=line_px, tol=line_tol) * (shift == 0)
+    return _clip(base + path - radius_px + shift, 0, h - 1).astype(np.float64)
+
+
+def _line_skip(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np.int64], *, max_px: int,
+               tol: float, departure: float = 0.25) -> NDArray[np.int64]:
+    """Rows to move each column's boundary down over a thin extremal line at the boundary.
+
+    A far ground edge often shows as a thin line one or two rows high, darker (or brighter) than both
+    the background above and the ground below (the shadowed foot of distant terrain, a seam of snow
+    beyond the drivable surface). The strongest step is then the top of that line, but the line is
+    not part of the homogeneous near region: the ground starts below it. Per column (band rows,
+    ``k`` = first row below the boundary), with the background level ``a`` (mean of the three rows
+    above the boundary) and the ground level ``g`` (mean of rows ``k + max_px .. k + max_px + 2``),
+    row ``k + i`` (``i < max_px``, consecutively from ``i = 0``) is skipped when it lies outside
+    ``[min(a, g) - t, max(a, g) + t]`` with ``t = tol + departure * |g - a|``, while the three ground
+    rows stay within ``t`` of ``g`` (a uniform region, not texture). Returns the shift in rows (>= 0).
+    """
+    return _line_skip_kernel(np.ascontiguousarray(raw, dtype=np.float32), np.asarray(k, np.int64),
+                             np.asarray(cols, np.int64), int(max_px), float(tol), float(departure))
+
+
+@numba.njit(cache=True)
+def _line_skip_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np.int64], max_px: int,
+                      tol: float, departure: float) -> NDArray[np.int64]:
+    """Per-column loop of :func:`_line_skip` (rows clipped to the band)."""
+    nrow = raw.shape[0]
+    skip = np.zeros(cols.shape[0], np.int64)
+    for c in range(cols.shape[0]):
+        x = cols[c]
+        px = np.empty(max_px + 6, np.float64)  # rows k-3 .. k+max_px+2 of this column
+        for j in range(max_px + 6):
+            px[j] = raw[min(max(k[c] - 3 + j, 0), nrow - 1), x]
+        a = (px[2] + px[1] + px[0]) / 3.0  # rows k-1, k-2, k-3
+        g0, g1, g2 = px[max_px + 3], px[max_px + 4], px[max_px + 5]
+        g = (g0 + g1 + g2) / 3.0
+        t = tol + departure * abs(g - a)
+        if abs(g0 - g) > t or abs(g1 - g) > t or abs(g2 - g) > t:
+            continue  # no uniform ground below: texture, not a line on a homogeneous region
+        lo, hi = min(a, g) - t, max(a, g) + t
+        for i in range(max_px):
+            v = px[3 + i]
+            if lo <= v <= hi:
+                break
+            skip[c] += 1
+    return skip
 
 
 #: Rows of band kept above the refinement search range: the ramp walk and its clean reference above.
@@ -763,6 +930,11 @@ def extract_horizon(
     max_slope: float = 3.0,
     min_seed_weight: float = 1e-4,
     refine_px: int | None = None,
+    long_edge_percentile: float | None = 70.0,
+    long_min_length_frac: float = 0.08,
+    long_gate: float = 0.25,
+    line_skip_px: int = 2,
+    line_skip_tol: float = 2.0,
 ) -> HorizonResult:
     """Horizon-line extraction (thesis 3.1.4, eqs 11-16).
 
@@ -802,6 +974,17 @@ def extract_horizon(
     refine_px : half-height [full px] of the band around the chosen horizon in which
         :func:`refine_rows` snaps it to the strongest step edge at full resolution; default
         ``ceil(2.5 / scale) + 2`` (9 px for a 640-wide image on a 240-wide work copy); 0 turns it off.
+    long_edge_percentile, long_min_length_frac, long_gate : the second edge pass (ground mode with a
+        pose only; :func:`_long_faint_segments`): Canny on the same gradients with the high threshold
+        at this percentile (floored at 8, about a 2-grey-level step), in the rows within 3 sigma of the
+        predicted horizon, keeping pieces at least ``long_min_length_frac`` x the width long. Its
+        candidates are kept only when the first pass's best candidate has ``W_dist >= long_gate``
+        (it lies in the prediction's core, |d| <= 1.67 sigma: flat ground, where the prediction is
+        trusted); otherwise (rising terrain) they are dropped. ``long_edge_percentile=None`` turns the
+        pass off.
+    line_skip_px, line_skip_tol : ground mode: after the refinement, the boundary moves down over up to
+        this many rows of a thin line at the boundary that is darker or brighter than both the
+        background above and the uniform ground below (:func:`_line_skip`); 0 turns it off.
 
     Returns
     -------
@@ -848,16 +1031,28 @@ def extract_horizon(
         dist_tail = 0.2 if have_prediction and not sky else 0.0
 
     # Step 1: seed region statistics.
-    seed_mask = seed_region_mask(h, w)
-    stats = seed_statistics(gray, seed_mask)
-    # Step 2: candidate segments.
+    stats = _seed_statistics_default(gray)  # == seed_statistics(gray, seed_region_mask(h, w))
+    # Step 2: candidate segments (2b: with a pose in ground mode, plus long faint edges near the
+    # predicted horizon, kept only if the first pass's best candidate agrees with the prediction).
+    long_pass = long_edge_percentile is not None and have_prediction and not sky
+    gradients: list = []
     if min(h, w) >= 8:
         segments = _candidate_segments(
             gray, min_length_px=max(3.0, min_length_frac * w), rdp_epsilon_px=rdp_epsilon_px,
             max_slope=max_slope, canny_percentile=canny_percentile, blur_sigma_px=blur_sigma_px,
+            gradients_out=gradients if long_pass else None,
         )
     else:
         segments = np.zeros((0, 4))
+    n_first = len(segments)
+    if gradients:
+        extra = _long_faint_segments(
+            gradients[0], pred, band_px=3.0 * max(sigma_dist_frac * h, 1.0), percentile=long_edge_percentile,
+            min_length_px=max(3.0, long_min_length_frac * w), rdp_epsilon_px=rdp_epsilon_px,
+            max_slope=max_slope,
+        )
+        if len(extra):
+            segments = np.vstack([segments, extra])
     # Step 3: weights.
     sub = gray[::2, ::2]
     lo, hi = percentile_int(sub, [1.0, 99.0]) if sub.size else (0.0, 0.0)
@@ -868,6 +1063,14 @@ def extract_horizon(
         dist_tail=dist_tail, sigma_tail_px=sigma_tail_frac * h,
     )
     total = weights["total"]
+    first_best = int(np.argmax(total[:n_first])) if n_first else -1
+    if n_first < len(total) and (first_best < 0 or weights["dist"][first_best] < long_gate):
+        # The first pass's best candidate lies outside the prediction's core (rising terrain, where a
+        # faint edge at the flat-ground horizon is as likely a shading crease of the drivable floor):
+        # no second-pass candidates.
+        segments = segments[:n_first]
+        weights = {k: v[:n_first] for k, v in weights.items()}
+        total = weights["total"]
     seed = int(np.argmax(total)) if len(total) else -1
     reason = ""
     if seed < 0:
@@ -885,7 +1088,8 @@ def extract_horizon(
         if refine_px is None:
             refine_px = int(np.ceil(2.5 / min(sx, sy))) + 2
         if refine_px > 0:
-            rows = refine_rows(gray_full, _clip(rows, 0.0, h_full - 1.0), radius_px=refine_px)
+            rows = refine_rows(gray_full, _clip(rows, 0.0, h_full - 1.0), radius_px=refine_px,
+                               line_px=line_skip_px if not sky else 0, line_tol=line_skip_tol)
         degraded = False
     else:
         pieces = []

@@ -1,0 +1,171 @@
+"""HL issue 3, second round: the long faint-edge pass (2b), the thin-line skip of the refinement, and the
+bit-exact helpers added for speed (docs/roi.md)."""
+
+import numpy as np
+import pytest
+
+from arcticnav.geometry import matrix_to_quat, quat_to_matrix
+from arcticnav.types import CameraModel, Pose
+from arcticnav.vision.horizon import (
+    _area_taps,
+    _column_share,
+    _gravity_row,
+    _line_skip,
+    extract_horizon,
+    predicted_horizon_rows,
+)
+
+H, W = 480, 640
+
+
+def _camera_pose(pitch_down_deg: float) -> Pose:
+    p = np.radians(pitch_down_deg)
+    right = np.array([0.0, -1.0, 0.0])
+    forward = np.array([np.cos(p), 0.0, -np.sin(p)])
+    return Pose(np.zeros(3), matrix_to_quat(np.column_stack([right, np.cross(forward, right), forward])))
+
+
+def _rock_over_faint_edge(seed: int, edge: int) -> np.ndarray:
+    """Fog (219) over a high-contrast rock face with a ragged foot, a band of distant snow (204) between
+    the foot and the far ground edge at ``edge``, and near snow (215) with grain that grows towards the
+    camera: the first pass's adaptive Canny threshold is set by rock and grain and misses the faint edge."""
+    rng = np.random.default_rng(seed)
+    yy = np.arange(H)[:, None]
+    img = np.full((H, W), 219.0)
+    top = edge - 40 - np.abs(np.cumsum(rng.normal(0, 3.0, W)))
+    foot = edge - 12 - np.abs(np.cumsum(rng.normal(0, 1.5, W)))
+    rock = (yy >= top[None, :] - 80) & (yy < foot[None, :])
+    img[rock] = (110 + rng.normal(0, 25, (H, W)))[rock]
+    img[(yy >= foot[None, :]) & (yy < edge)] = 204.0
+    img[edge:] = 215.0
+    img += np.clip(0.2 * (yy - edge), 0, 14) * (yy >= edge) * rng.normal(0, 1, (H, W))
+    return np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+
+
+def test_long_pass_recovers_a_faint_ground_edge_under_rock():
+    cam = CameraModel.from_fovy(W, H, 45.0)
+    pose = _camera_pose(10.0)
+    edge = round(predicted_horizon_rows(cam, pose)[0])
+    hits_on = hits_off = 0
+    for seed in range(12):
+        img = _rock_over_faint_edge(seed, edge)
+        on = extract_horizon(img, camera=cam, pose=pose)
+        off = extract_horizon(img, camera=cam, pose=pose, long_edge_percentile=None)
+        hits_on += np.median(np.abs(on.rows - edge)) <= 2.0
+        hits_off += np.median(np.abs(off.rows - edge)) <= 2.0
+    # at the time of writing: 7 of 12 with the long pass, 4 of 12 without
+    assert hits_on >= 6
+    assert hits_on >= hits_off + 2
+
+
+def test_long_pass_needs_a_pose_and_ground_mode():
+    cam = CameraModel.from_fovy(W, H, 45.0)
+    pose = _camera_pose(10.0)
+    img = _rock_over_faint_edge(0, round(predicted_horizon_rows(cam, pose)[0]))
+    for kwargs in ({}, {"mode": "sky", "camera": cam, "pose": pose}):
+        a = extract_horizon(img, **kwargs)
+        b = extract_horizon(img, long_edge_percentile=None, **kwargs)
+        assert np.array_equal(a.rows, b.rows)
+        assert len(a.candidates.segments) == len(b.candidates.segments)
+
+
+def test_long_pass_is_dropped_when_the_first_choice_is_far_from_the_prediction():
+    # Rising terrain: the strong snow/sky boundary lies 100 px above the flat-ground prediction; the
+    # first pass's best candidate gets its W_dist from the tail (< long_gate), so the faint long crease
+    # at the prediction must not become the horizon.
+    cam = CameraModel.from_fovy(W, H, 45.0)
+    pose = _camera_pose(10.0)
+    pred = round(predicted_horizon_rows(cam, pose)[0])
+    rng = np.random.default_rng(5)
+    yy = np.arange(H)[:, None]
+    img = np.where(yy < pred - 100, 232.0, 200.0) + np.where(yy >= pred, 6.0, 0.0) + np.zeros((1, W))
+    img += np.clip(0.1 * (yy - pred + 100), 0, 10) * (yy >= pred - 100) * rng.normal(0, 1, (H, W))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    gated = extract_horizon(img, camera=cam, pose=pose)
+    off = extract_horizon(img, camera=cam, pose=pose, long_edge_percentile=None)
+    assert np.array_equal(gated.rows, off.rows)
+    assert np.median(np.abs(gated.rows - (pred - 100))) <= 2.0
+
+
+def test_thin_dark_line_at_the_ground_edge_belongs_above_it():
+    # fog 219 over ground 216 (smooth near the edge, grainy near the camera), with a two-row dark line
+    # (200, 208) on top of the ground: the ground (the homogeneous near region) starts below the line
+    rng = np.random.default_rng(1)
+    edge = 250
+    img = np.full((H, W), 219.0)
+    img[edge - 2] = 200.0
+    img[edge - 1] = 208.0
+    img[edge:] = 216.0
+    yy = np.arange(H)[:, None]
+    img += np.clip(0.1 * (yy - edge), 0, 8) * (yy >= edge) * rng.normal(0, 1, (H, W))  # grain near the camera
+    img = np.clip(img + rng.normal(0, 0.4, img.shape), 0, 255).astype(np.uint8)
+    res = extract_horizon(img)
+    assert np.mean(res.rows == edge) >= 0.95
+    plain = extract_horizon(img, line_skip_px=0)
+    assert np.mean(plain.rows == edge - 2) >= 0.95  # strongest step: the top of the line (as in sky mode)
+
+
+def test_line_skip_leaves_a_transition_row_and_texture_alone():
+    ncol = 4
+    # rows of the band (columns identical); k = 4 is the first row below the boundary
+    transition = [219, 219, 219, 219, 212, 205, 205, 205, 205, 205]  # 212 lies between 219 and 205
+    line = [219, 219, 219, 219, 190, 198, 205, 205, 205, 205]
+    textured = [219, 219, 219, 219, 190, 198, 185, 225, 205, 190]  # no uniform ground below
+    raw = np.array([transition, line, textured, transition], dtype=np.float32).T.copy()
+    k = np.full(ncol, 4, np.int64)
+    skip = _line_skip(raw, k, np.arange(ncol), max_px=2, tol=2.0)
+    assert skip.tolist() == [0, 2, 0, 0]
+
+
+def test_column_share_matches_the_numpy_formula():
+    rng = np.random.default_rng(3)
+    gray = rng.integers(0, 256, (37, 29), dtype=np.uint8)
+    xi = rng.integers(0, 29, (11, 16))
+    yi = rng.integers(0, 37, (11, 16))
+    q1, q3 = 80.0, 170.0
+    a = (gray > q1) & (gray < q3)
+    col = np.zeros((38, 29), np.int64)
+    col[1:] = np.cumsum(a, axis=0)
+    expected = (col[37][xi] - col[yi, xi]).sum(axis=1) / np.maximum((37 - yi).sum(axis=1), 1)
+    assert np.array_equal(_column_share(gray, q1, q3, xi, yi), expected)
+
+
+def _area_taps_reference(n_in, n_out):
+    g = int(np.gcd(n_in, n_out))
+    p, q = n_in // g, n_out // g
+    firsts, counts, rows = [], [], []
+    for blk in range(g):
+        for o in range(q):
+            ov = [max(min((i + 1) * q, (o + 1) * p) - max(i * q, o * p), 0) for i in range(p)]
+            nz = [i for i in range(p) if ov[i] > 0]
+            firsts.append(blk * p + nz[0])
+            counts.append(len(nz))
+            rows.append([ov[i] for i in nz])
+    k = max(counts)
+    taps = np.zeros((len(rows), k), np.float32)
+    for r, t in enumerate(rows):
+        taps[r, : len(t)] = t
+    return np.array(firsts), np.array(counts), taps, p
+
+
+@pytest.mark.parametrize("sizes", [(640, 240), (480, 180), (1388, 160), (750, 300), (100, 7), (7, 3)])
+def test_area_taps_match_the_overlap_definition(sizes):
+    got, ref = _area_taps(*sizes), _area_taps_reference(*sizes)
+    for a, b in zip(got[:3], ref[:3]):
+        assert np.array_equal(a, b)
+    assert got[2].dtype == np.float32
+    assert got[3] == ref[3]
+
+
+def test_gravity_row_is_quat_to_matrix_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for q in list(rng.normal(size=(500, 4))) + [_camera_pose(10.0).orientation_wxyz]:
+        assert tuple(quat_to_matrix(q)[2]) == _gravity_row(q)
+
+
+@pytest.mark.parametrize("shape", [(180, 240), (120, 160), (7, 5), (1, 1), (2, 9), (481, 641)])
+def test_default_seed_statistics_match_the_mask_form(shape):
+    from arcticnav.vision.horizon import _seed_statistics_default, seed_region_mask, seed_statistics
+
+    gray = np.random.default_rng(6).integers(0, 256, shape, dtype=np.uint8)
+    assert _seed_statistics_default(gray) == seed_statistics(gray, seed_region_mask(*shape))
