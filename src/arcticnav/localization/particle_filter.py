@@ -42,7 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.config import CompassConfig, LocalizationConfig
-from arcticnav.geometry import quat_from_euler, quat_multiply, quat_to_matrix, wrap_angle
+from arcticnav.geometry import quat_from_euler, quat_multiply, quat_to_euler, quat_to_matrix, wrap_angle
 from arcticnav.localization.association import (
     DEFAULT_MAX_DISTANCE,
     descriptor_distances,
@@ -801,6 +801,50 @@ class _Compass:
         return compass.body_yaw_change(result.rotation, frame.camera_in_base) if result.ok else None
 
 
+class _CompassTrack:
+    """The odometry track with the visual compass's heading, one message per frame, for the start-pose
+    fit: wheel odometry's yaw rate is biased in skid-steer turns (10 % on a 12 m loop), the compass's
+    is not, so the GPS-vs-track heading fit is not biased by the turns driven while it buffers."""
+
+    def __init__(self) -> None:
+        self._messages: list[Odometry] = []
+        self._last: Odometry | None = None
+        self._heading: float | None = None
+        self._xy = np.zeros(2)
+        self._compass_frames = 0
+
+    def add(self, frame: Frame, compass_yaw_rad: float | None) -> None:
+        usable_odometry = [o for o in frame.odometry if np.all(np.isfinite(o.position_m))]
+        if self._heading is None:
+            if not usable_odometry:
+                return
+            first = usable_odometry[0]
+            self._heading = float(quat_to_euler(first.orientation_wxyz)[2])
+            self._xy = np.asarray(first.position_m[:2], dtype=np.float64).copy()
+            self._last = first
+            self._messages.append(Odometry(first.t_s, np.array([self._xy[0], self._xy[1], 0.0]),
+                                           quat_from_euler(0.0, 0.0, self._heading), 0.0, 0.0))
+            usable_odometry = usable_odometry[1:]
+        inc = odometry_increment(self._last, usable_odometry)
+        if usable_odometry:
+            self._last = usable_odometry[-1]
+        if inc is None:
+            return
+        dyaw = inc.yaw_change_rad if compass_yaw_rad is None else compass_yaw_rad
+        self._compass_frames += compass_yaw_rad is not None
+        mid = self._heading + 0.5 * dyaw
+        self._xy = self._xy + inc.distance_m * np.array([np.cos(mid), np.sin(mid)])
+        self._heading += dyaw
+        self._messages.append(Odometry(frame.t_s, np.array([self._xy[0], self._xy[1], 0.0]),
+                                       quat_from_euler(0.0, 0.0, self._heading), 0.0, 0.0))
+
+    def track(self, odometry: list[Odometry]) -> list[Odometry]:
+        """The compass track once the compass measured most of its frames, else the raw ``odometry``."""
+        if len(self._messages) >= 3 and self._compass_frames >= 0.8 * (len(self._messages) - 1):
+            return self._messages
+        return odometry
+
+
 def _light(frame: Frame) -> Frame:
     """The frame without its image (buffered frames keep only sensors and features)."""
     return replace(frame, image=np.zeros((1, 1, 3), dtype=np.uint8))
@@ -829,6 +873,7 @@ def localize(
     """
     detect = features_of or (lambda f: _features_of(f, config))
     visual_compass = _Compass(config.compass)
+    heading_track = _CompassTrack()
     buffer: list[tuple[Frame, Features | None, float | None]] = []
     odometry: list[Odometry] = []
     fixes: list[GpsFix] = []
@@ -854,8 +899,8 @@ def localize(
     def start(first: Frame) -> ParticleFilter:
         roll_pitch = attitude_from_gravity(np.mean(imu[: max(1, min(len(imu), 10))], axis=0)) if imu else (0.0, 0.0)
         state = fit_initial_state(
-            odometry, fixes, first.t_s, sigma_rated_m=config.gps_sigma_rated_m, yaw_prior=yaw_prior,
-            roll_pitch_rad=roll_pitch,
+            heading_track.track(odometry), fixes, first.t_s, sigma_rated_m=config.gps_sigma_rated_m,
+            yaw_prior=yaw_prior, roll_pitch_rad=roll_pitch,
         )
         if state is None:  # no GPS at all: start at the origin, heading unknown
             state = InitialState(np.zeros(3), np.eye(3), 0.0 if yaw_prior is None else yaw_prior[0],
@@ -884,6 +929,7 @@ def localize(
         if pf is None:
             buffer.append((_light(frame), feats, yaw))
             odometry.extend(frame.odometry)
+            heading_track.add(frame, yaw)
             fixes.extend(f for f in frame.gps if usable(f))
             imu.extend(s.linear_acceleration_mps2 for s in frame.imu if np.all(np.isfinite(s.linear_acceleration_mps2)))
             ready = False
@@ -891,7 +937,8 @@ def localize(
             if pose_prior or (fixes and (yaw_prior is not None or len(buffer) >= config.init_max_frames)):
                 ready = True
             elif len(fixes) >= 3:
-                state = fit_initial_state(odometry, fixes, buffer[0][0].t_s, sigma_rated_m=config.gps_sigma_rated_m)
+                state = fit_initial_state(heading_track.track(odometry), fixes, buffer[0][0].t_s,
+                                          sigma_rated_m=config.gps_sigma_rated_m)
                 ready = state is not None and state.yaw_sigma_rad <= np.radians(config.init_yaw_max_sigma_deg)
             if ready:
                 pf = start(buffer[0][0])
