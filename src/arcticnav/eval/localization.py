@@ -523,7 +523,8 @@ def _jsonable(value: Any) -> Any:
 
 # ------------------------------------------------------------------------------------------- figures
 
-_COLOURS = {"gps_only": "tab:orange", "dead_reckoning": "tab:green", "ekf": "tab:blue", "slam": "tab:red"}
+_COLOURS = {"gps_only": "tab:orange", "dead_reckoning": "tab:green", "ekf": "tab:blue", "slam": "tab:red",
+            "odometry_smoothed": "tab:cyan", "slam_smoothed": "tab:purple"}
 
 
 def plot_pose_panels(path: Path, truth: Trajectory, estimates: dict[str, Trajectory], *, title: str = "") -> Path:
