@@ -45,8 +45,9 @@ def localization_config(config_file: Path | None, *, particles: int | None, gps_
 
 
 def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmarks: LandmarkMap, *,
-               ellipse_every: int = 50, title: str = "") -> Path:
-    """Top-down map: the estimate with horizontal 95 % ellipses, the GPS fixes, landmarks by height."""
+               ellipse_every: int = 50, title: str = "", smoothed: Trajectory | None = None) -> Path:
+    """Top-down map: the estimate with horizontal 95 % ellipses, the GPS fixes, landmarks by height, and
+    the smoothed (whole-log) estimate when given."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -66,6 +67,9 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
     ax.plot(trajectory.position_m[:, 0], trajectory.position_m[:, 1], "-", color="tab:red", lw=1.4,
             label="estimate")
     draw_ellipses_95(ax, trajectory, every=ellipse_every, colour="tab:red")
+    if smoothed is not None:
+        ax.plot(smoothed.position_m[:, 0], smoothed.position_m[:, 1], "-", color="tab:purple", lw=1.2,
+                label="smoothed (whole log)")
     # frame the path and the fixes: far landmarks (hundreds of metres, poorly ranged) would shrink it away
     xy = np.vstack([trajectory.position_m[:, :2], gps_xy_m.reshape(-1, 2)])
     lo, hi = xy.min(axis=0), xy.max(axis=0)
@@ -108,7 +112,7 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
     write_landmarks_csv(out / "landmarks.csv", result.landmarks)
     gps_xy = np.array(gps).reshape(-1, 2)
     map_figure(out / "map.png", result.trajectory, gps_xy, result.landmarks,
-               title=f"{Path(traverse_path).name}: {config.particles} particles")
+               title=f"{Path(traverse_path).name}: {config.particles} particles", smoothed=smoothed.smoothed)
     ms = np.asarray(result.diagnostics.get("ms_per_frame", []), dtype=float)
     summary = {
         "traverse": str(traverse_path),
