@@ -10,10 +10,14 @@ import pytest
 
 from arcticnav.eval.terrain import (
     LandmarkSynthesis,
+    SlopeSynthesis,
     read_point_shapefile,
+    regional_prior,
     s_path,
+    slam_landmark_statistics,
     synthesise_observations,
 )
+from arcticnav.types import LandmarkMap
 
 BOUNDS = (-300.0, 300.0, -300.0, 300.0)
 
@@ -39,7 +43,8 @@ def test_s_path_has_the_requested_length_and_two_bends():
 def test_synthetic_landmarks_get_worse_with_range_and_slopes_have_2p3_deg_noise():
     rng = np.random.default_rng(0)
     obs = synthesise_observations(_Plane(), s_path(BOUNDS), BOUNDS, rng,
-                                  landmarks=LandmarkSynthesis(n_candidates=6000))
+                                  landmarks=LandmarkSynthesis.thesis_density(n_candidates=6000),
+                                  slopes=SlopeSynthesis.thesis_geometry())
     true_z = _Plane().elevation(obs.landmark_mean_m[:, 0], obs.landmark_mean_m[:, 1])
     # z error against the terrain under the estimated xy (the xy error adds slope * |dxy|)
     err = obs.landmark_mean_m[:, 2] - true_z
@@ -53,6 +58,74 @@ def test_synthetic_landmarks_get_worse_with_range_and_slopes_have_2p3_deg_noise(
     assert np.std(slope_err) == pytest.approx(2.3, rel=0.05)
     grid = obs.slopes(1.0)
     np.testing.assert_allclose(np.round(grid.xy / 5.0) * 5.0, grid.xy, atol=1e-9)
+
+
+def test_default_landmarks_match_the_slam_archive_statistics():
+    # the particle filter's archive on the 549 m switchback: 0.067 per metre with 1-sigma <= 5 m, median 3 m
+    # (90 %: 17 m) from the path, 3.7 m RMS elevation error
+    path = s_path(BOUNDS)
+    obs = synthesise_observations(_Plane(), path, BOUNDS, np.random.default_rng(1))
+    lm = LandmarkMap(np.arange(len(obs.landmark_init_range_m)), obs.landmark_mean_m, obs.landmark_cov_m2,
+                     obs.landmark_init_range_m)
+    st = slam_landmark_statistics(lm, path, _Plane())
+    sel = st["selected"]
+    assert sel["n"] == st["all"]["n"]  # all pass 1-sigma <= 5 m
+    assert 0.05 < sel["per_m"] < 0.09
+    assert sel["dist_to_path_m"][1] < 6.0 and sel["dist_to_path_m"][2] < 25.0
+    assert 2.5 < sel["z_error_m"]["rms"] < 5.0
+    # the thesis-sized set is two orders of magnitude richer
+    rich = synthesise_observations(_Plane(), path, BOUNDS, np.random.default_rng(1),
+                                   landmarks=LandmarkSynthesis.thesis_density())
+    assert len(rich.elevations(1.0)) > 80 * sel["n"]
+
+
+def test_slam_landmark_statistics_counts_and_errors():
+    path = np.column_stack([np.linspace(0.0, 100.0, 101), np.zeros(101)])
+    pos = np.array([[10.0, 2.0, 1.0], [50.0, -4.0, -1.0], [90.0, 30.0, 0.0]])
+    cov = np.stack([np.eye(3) * 0.25, np.eye(3) * 4.0, np.eye(3) * 100.0])
+    lm = LandmarkMap(np.arange(3), pos, cov, np.array([25.0, 30.0, 40.0]))
+    flat = type("Flat", (), {"elevation": staticmethod(lambda x, y: np.zeros(np.shape(x)))})()
+    st = slam_landmark_statistics(lm, path, flat)
+    assert st["path_length_m"] == pytest.approx(100.0)
+    assert st["all"]["n"] == 3 and st["selected"]["n"] == 2  # sigma 10 m is dropped
+    assert st["selected"]["per_m"] == pytest.approx(0.02)
+    assert st["selected"]["z_error_m"]["rms"] == pytest.approx(1.0)
+    assert st["selected"]["dist_to_path_m"][1] == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="path"):
+        slam_landmark_statistics(lm, path[:1], flat)
+
+
+def test_slopes_carry_a_correlated_attitude_error():
+    sp = SlopeSynthesis(samples_per_m=30.0)
+    obs = synthesise_observations(_Plane(), s_path(BOUNDS), BOUNDS, np.random.default_rng(2), slopes=sp)
+    err = np.degrees(np.arctan(obs.slope_dzdxy[:, 0]) - np.arctan(0.1))
+    assert np.std(err) == pytest.approx(np.hypot(2.3, 1.0), rel=0.1)
+    # samples made at nearly the same place on the path share the tilt: their mean error does not average out
+    frac = obs.slope_path_frac
+    bins = np.floor(frac * 540.0 / 2.0).astype(int)  # 2 m of path
+    means = np.array([err[bins == b].mean() for b in np.unique(bins) if np.sum(bins == b) > 20])
+    assert np.std(means) == pytest.approx(1.0, rel=0.3)
+    assert sp.error_correlation == pytest.approx(1.0 / (1.0 + 2.3**2))
+    assert obs.slope_error_correlation == pytest.approx(sp.error_correlation)
+    near = np.hypot(*(obs.slope_xy_m[:200] - s_path(BOUNDS)[0]).T)
+    assert near.max() < 15.0 + 15.0  # 15 m ahead of a rover within the first metres
+
+
+class _Tilted:
+    def __init__(self, gx, gy):
+        self.g = (gx, gy)
+
+    def elevation(self, x, y):
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        return self.g[0] * x + self.g[1] * y + 2.0 * np.sin(x / 40.0) * np.cos(y / 55.0)
+
+
+def test_regional_prior_reports_the_tilt_of_its_windows():
+    sites = [_Tilted(0.03, -0.01), _Tilted(-0.05, 0.02)]
+    reg = regional_prior(sites, np.zeros((1, 2)), window_m=400.0)
+    expected = np.sqrt(np.mean(np.square([0.03, -0.01, -0.05, 0.02])))
+    assert reg["gradient_rms"] == pytest.approx(expected, rel=0.15)
+    assert reg["n_windows"] == 2 and reg["variance_m2"] > 0
 
 
 def _write_point_shapefile(stem, xy, values):
@@ -82,8 +155,12 @@ def test_point_shapefile_round_trip(tmp_path):
 def test_terrain_eval_end_to_end(tmp_path):
     pytest.importorskip("arcticnav.sim.terrain")
     from arcticnav.eval.terrain import run_terrain_eval
+    from arcticnav.mapping.observations import LandmarkSelection
 
-    m = run_terrain_eval(tmp_path, fractions=(0.25, 1.0), resolution_m=10.0, sweep=False)
+    # the thesis-sized landmark set: with the SLAM-matched default (8 landmarks at 25 %) the hull is a few
+    # 10 m cells, too few to compare the GP with the mesh
+    m = run_terrain_eval(tmp_path, fractions=(0.25, 1.0), resolution_m=10.0, sweep=False,
+                         landmarks=LandmarkSynthesis.thesis_density(), selection=LandmarkSelection())
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["checks"] == json.loads(json.dumps(m["checks"]))
     assert m["checks"]["pass_gp_hull_le_1p1_trimesh"]

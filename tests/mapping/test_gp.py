@@ -172,6 +172,30 @@ class SolverContract:
         expect = np.sqrt(np.einsum("ij,jk,ik->i", hq, cov, hq) + 1e-6)
         np.testing.assert_allclose(gp.predict(q)[1], expect, rtol=2e-3)
 
+    def test_plane_prior_centred_on_a_given_gradient_is_bayesian_linear_regression(self):
+        """An informative gradient prior N(g0, s^2): the posterior plane shrinks to g0 as R&W eq 2.42 says."""
+        rng = np.random.default_rng(6)
+        xy = rng.uniform(0, 60, (12, 2))
+        sigma = 2.0
+        z = 3.0 + 0.2 * xy[:, 0] - 0.1 * xy[:, 1] + rng.normal(0, sigma, 12)
+        prior, g0 = (50.0, 0.03), (0.0, 0.0)
+        gp = TerrainGP(SquaredExponential(1e-6, 25.0), solver=self.solver, domain=(0, 60, 0, 60),
+                       mean_prior_std=prior, mean_prior_gradient=g0).fit(elevations=ElevationObs(xy, z, sigma**2))
+        off, grad, ref = gp.mean_surface
+        h = np.column_stack([np.ones(12), xy - ref])
+        b_inv = np.diag(1.0 / np.array([prior[0], prior[1], prior[1]]) ** 2)
+        centre = np.array([np.mean(z - (xy - ref) @ np.array(g0)), *g0])  # offset fitted, gradient given
+        cov = np.linalg.inv(b_inv + h.T @ h / sigma**2)
+        coef = cov @ (b_inv @ centre + h.T @ z / sigma**2)
+        np.testing.assert_allclose([off, *grad], coef, rtol=1e-4, atol=1e-6)
+        assert np.all(np.abs(grad) < np.abs([0.2, -0.1]))  # pulled towards the prior's 0
+        vague = TerrainGP(SquaredExponential(1e-6, 25.0), solver=self.solver, domain=(0, 60, 0, 60),
+                          mean_prior_std=(50.0, 0.5)).fit(elevations=ElevationObs(xy, z, sigma**2))
+        far = np.array([[600.0, 600.0]])
+        assert gp.predict(far)[1][0] < vague.predict(far)[1][0]
+        with pytest.raises(ValueError, match="mean_prior_gradient"):
+            TerrainGP(mean_prior_gradient=(0.1,))
+
     def test_directional_slopes_equal_partial_derivatives(self, small_problem):
         elev, slopes, query = small_problem
         n = len(slopes)

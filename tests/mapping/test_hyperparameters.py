@@ -142,3 +142,17 @@ def test_sum_kernel_solvers_agree(prior_draw):
     assert np.sqrt(np.mean((m1 - m2) ** 2)) < 0.02
     assert np.max(np.abs(s1 - s2)) < 0.02
     assert sc.log_marginal_likelihood() == pytest.approx(ex.log_marginal_likelihood(), abs=1.0)
+
+
+def test_fit_about_a_given_plane_gradient_equals_fitting_the_detrended_data(prior_draw):
+    """``mean_gradient`` holds the plane's tilt: the same fit as a constant mean on data minus that tilt."""
+    elev, slopes = prior_draw
+    g = np.array([0.07, -0.04])
+    tilted_e = ElevationObs(elev.xy, elev.z + elev.xy @ g, elev.var)
+    tilted_s = SlopeObs(slopes.xy, slopes.dzdxy + g, slopes.var)
+    start = SquaredExponential(2.0, 40.0)
+    a = fit_hyperparameters(tilted_e, tilted_s, kernel=start, mean="plane", mean_gradient=g, max_iter=30)
+    b = fit_hyperparameters(elev, slopes, kernel=start, mean="constant", max_iter=30)
+    assert a.kernel.lengthscale == pytest.approx(b.kernel.lengthscale, rel=1e-4)
+    assert a.kernel.variance == pytest.approx(b.kernel.variance, rel=1e-4)
+    assert a.lml == pytest.approx(b.lml, abs=1e-3)

@@ -1,21 +1,24 @@
 """Terrain-map evaluation (thesis 5.3, Table 7, Figures 52-57) and the synthetic observations it uses.
 
-Until the SLAM stack supplies real landmarks, observations are synthesised from the true terrain along
-an S-shaped switchback traverse:
+Observations are synthesised from the true terrain along an S-shaped switchback traverse, with the
+statistics of what this stack produces (:func:`slam_landmark_statistics` of the particle filter's archive
+on the 549 m switchback run; the camera-slope projection's range and the filter's attitude error):
 
-* landmarks: points seen 20-100 m ahead of and beside the rover (range log-uniform in 5-100 m, so that
-  near ones dominate as in SLAM; the map keeps those initialised beyond 20 m), with a 3x3 covariance
-  elongated along the viewing ray whose elevation std grows with range; the estimate is the true point
-  plus a draw from that covariance, turned into elevation observations by eq 63
-  (:func:`arcticnav.mapping.observations.landmark_elevations`);
-* slopes: world-frame ``(dz/dx, dz/dy)`` samples of ground 3-60 m ahead within the camera's field of
-  view, with 2.3 deg angle noise, averaged on a 5 m grid within 2.5 m of each node
-  (:func:`arcticnav.mapping.observations.grid_slopes`).
+* landmarks: points seen 2-30 m from the rover (range log-uniform, ahead and aside), 0.068 per metre of
+  path, with a 3x3 covariance elongated along the viewing ray and an elevation std of 3 m + 5 % of the
+  range; the estimate is the true point plus a draw from that covariance, turned into elevation
+  observations by eq 63 (:func:`arcticnav.mapping.observations.landmark_elevations`). The thesis-sized set
+  (about 5,000 landmarks 20-100 m out, metre-level accuracy) is :meth:`LandmarkSynthesis.thesis_density`;
+* slopes: world-frame ``(dz/dx, dz/dy)`` samples of ground 1.5-15 m ahead within the camera's field of
+  view, with 2.3 deg angle noise plus the rover's attitude error (1 deg, correlated over 20 m of path),
+  averaged on a 5 m grid within 2.5 m of each node (:func:`arcticnav.mapping.observations.grid_slopes`,
+  with the attitude share of the error not averaging down within a node).
 
 The GP's kernel is a short SE term fitted by eq 75 plus, by default, a regional SE term held fixed at
 values read from terrain other than the mapped site (:func:`regional_prior`); the mean plane is
-marginalised (``TerrainGP.mean_prior_std``), so its uncertainty is part of the std that the
-coverage figures score.
+marginalised (``TerrainGP.mean_prior_std``), its gradient with the prior ``N(0, gradient_rms^2)`` of the
+same regional windows, so its uncertainty is part of the std that the coverage figures score; the
+hyperparameters are refitted once about the generalised-least-squares plane (slopes included).
 
 This module does file I/O and plotting (it is ``eval/``); the mapping core does neither.
 """
@@ -106,24 +109,61 @@ def _headings(path: FloatArray) -> FloatArray:
 
 @dataclass(frozen=True)
 class LandmarkSynthesis:
-    """Noise model of synthesised SLAM landmarks (ranges in metres from the camera)."""
+    """Noise model of synthesised SLAM landmarks (ranges in metres from the camera).
+
+    The defaults match what this stack's particle filter archives for the map (:func:`slam_landmark_statistics`
+    of the 549 m switchback run, ``out/loc_eval_final/switchback540_white``): 37 landmarks with a 1-sigma
+    ellipsoid within 5 m, i.e. 0.067 per metre of path, median 3 m (90 %: 17 m) from the path, elevation
+    error 3.7 m RMS. :meth:`thesis_density` is the earlier, far richer set (about 9 per metre kept, 20-100 m
+    from the rover, 0.9-3.3 m elevation std: the thesis's ~5,000 landmarks with metre-level accuracy).
+    """
 
     n_candidates: int = 9000
-    range_m: tuple[float, float] = (5.0, 100.0)
+    #: candidates per metre of path; when set it replaces ``n_candidates``
+    per_m: float | None = 0.068
+    range_m: tuple[float, float] = (2.0, 30.0)
     half_fov_deg: float = 60.0  # ahead and aside
-    sigma_z_m: tuple[float, float] = (0.3, 0.03)  # sigma_z = a + b * range
+    sigma_z_m: tuple[float, float] = (3.0, 0.05)  # sigma_z = a + b * range
     sigma_range_frac: float = 0.02  # along the ray
     sigma_cross_frac: float = 0.004  # across the ray, horizontal
+
+    @classmethod
+    def thesis_density(cls, **overrides: Any) -> LandmarkSynthesis:
+        """The thesis-5.3-sized set: 9,000 candidates (about 5,000 kept beyond 20 m), 5-100 m, 0.3 m + 3 %."""
+        return cls(**{"n_candidates": 9000, "per_m": None, "range_m": (5.0, 100.0), "sigma_z_m": (0.3, 0.03),
+                      **overrides})
 
 
 @dataclass(frozen=True)
 class SlopeSynthesis:
-    """Noise model of synthesised world-frame slope samples."""
+    """Noise model of synthesised world-frame slope samples.
+
+    Range and field of view are those of the stack's camera-slope projection
+    (:func:`arcticnav.mapping.observations.slope_samples_from_camera`: 1.5-15 m, beyond which the flat-ground
+    projection of eqs 70-73 misplaces a sample by metres from a 0.4 m camera height; the camera's 640 x 480
+    px, 45 deg vertical field of view is 58 deg wide). Each world-frame slope inherits the rover's attitude
+    error: a shared tilt per instant, ``attitude_sigma_deg`` per axis, exponentially correlated over
+    ``attitude_corr_m`` of path (the particle filter's roll/pitch error on the 549 m switchback run: 1.0 deg
+    RMS, autocorrelation 0.5 at 10 m and 0.3 at 25 m). ``sigma_deg`` is the per-sample slope error (thesis 3.2).
+    """
 
     samples_per_m: float = 60.0
-    range_m: tuple[float, float] = (3.0, 60.0)
-    half_fov_deg: float = 25.0
+    range_m: tuple[float, float] = (1.5, 15.0)
+    half_fov_deg: float = 29.0
     sigma_deg: float = 2.3
+    attitude_sigma_deg: float = 1.0
+    attitude_corr_m: float = 20.0
+
+    @classmethod
+    def thesis_geometry(cls, **overrides: Any) -> SlopeSynthesis:
+        """The earlier synthesis: 3-60 m ahead, +-25 deg, independent 2.3 deg errors (no attitude error)."""
+        return cls(**{"range_m": (3.0, 60.0), "half_fov_deg": 25.0, "attitude_sigma_deg": 0.0, **overrides})
+
+    @property
+    def error_correlation(self) -> float:
+        """Share of a sample's error variance common to the samples of one node (the attitude tilt)."""
+        a, s = math.radians(self.attitude_sigma_deg) ** 2, math.radians(self.sigma_deg) ** 2
+        return a / (a + s)
 
 
 @dataclass(frozen=True)
@@ -138,6 +178,8 @@ class SyntheticObservations:
     slope_dzdxy: FloatArray  # (K, 2)
     slope_var: FloatArray  # (K, 2)
     slope_path_frac: FloatArray  # (K,)
+    #: share of the slope error variance that the samples of one node have in common (attitude)
+    slope_error_correlation: float = 0.0
 
     def elevations(self, frac: float = 1.0, selection: LandmarkSelection = LandmarkSelection()) -> ElevationObs:
         """Eq 63 elevation observations from the landmarks seen up to path fraction ``frac``."""
@@ -149,7 +191,66 @@ class SyntheticObservations:
         """Grid-averaged slope observations from the samples made up to path fraction ``frac``."""
         m = self.slope_path_frac <= frac
         return grid_slopes(self.slope_xy_m[m], self.slope_dzdxy[m], self.slope_var[m],
-                           spacing_m=spacing_m, radius_m=radius_m)
+                           spacing_m=spacing_m, radius_m=radius_m, error_correlation=self.slope_error_correlation)
+
+
+def slam_landmark_statistics(
+    landmarks: Any,
+    path_xy_m: FloatArray,
+    terrain: TrueTerrain | None = None,
+    *,
+    max_sigma_m: float = 5.0,
+) -> dict:
+    """What a SLAM landmark archive offers the map, to set :class:`LandmarkSynthesis` from (thesis 5.3).
+
+    Parameters
+    ----------
+    landmarks : LandmarkMap
+        ``position_m`` (M, 3), ``covariance_m2`` (M, 3, 3), ``initial_range_m`` (M,), world ENU.
+    path_xy_m : (N, 2)
+        The rover's true path [m] (evaluation only).
+    terrain : optional
+        The true terrain: adds the elevation error ``z - terrain(x, y)`` of the landmarks.
+    max_sigma_m : float
+        The map's selection: largest 1-sigma semi-axis [m] (thesis: 5 m).
+
+    Returns
+    -------
+    dict
+        ``path_length_m``; for ``all`` and for ``selected`` (1-sigma <= max_sigma_m): ``n``, ``per_m``,
+        ``dist_to_path_m`` (10/50/90 % quantiles), ``initial_range_m`` (same), ``sigma_z_m`` (median stated)
+        and, with ``terrain``, ``z_error_m`` (``rms``, ``mean``, ``std``).
+    """
+    from scipy.spatial import cKDTree
+
+    pos = np.asarray(landmarks.position_m, dtype=np.float64)
+    cov = np.asarray(landmarks.covariance_m2, dtype=np.float64)
+    r0 = np.asarray(landmarks.initial_range_m, dtype=np.float64)
+    path = np.asarray(path_xy_m, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] == 0:
+        raise ValueError(f"landmark positions must be (M, 3) with M >= 1, got {pos.shape}")
+    if path.ndim != 2 or path.shape[1] != 2 or path.shape[0] < 2:
+        raise ValueError(f"path must be (N, 2) with N >= 2, got {path.shape}")
+    length = float(np.sum(np.hypot(*np.diff(path, axis=0).T)))
+    sigma = np.sqrt(np.maximum(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[:, -1], 0.0))
+    dist = cKDTree(path).query(pos[:, :2])[0]
+    err = None if terrain is None else pos[:, 2] - np.asarray(terrain.elevation(pos[:, 0], pos[:, 1]), dtype=np.float64)
+
+    def summary(m: NDArray[np.bool_]) -> dict:
+        q = (10, 50, 90)
+        out: dict[str, Any] = {"n": int(m.sum()), "per_m": float(m.sum() / length)}
+        if m.any():
+            out["dist_to_path_m"] = np.percentile(dist[m], q).tolist()
+            out["initial_range_m"] = np.percentile(r0[m], q).tolist()
+            out["sigma_z_m"] = float(np.median(np.sqrt(np.maximum(cov[m, 2, 2], 0.0))))
+            if err is not None:
+                e = err[m]
+                out["z_error_m"] = {"rms": float(np.sqrt(np.mean(e**2))), "mean": float(e.mean()),
+                                    "std": float(e.std())}
+        return out
+
+    return {"path_length_m": length, "all": summary(np.ones(pos.shape[0], dtype=bool)),
+            "selected": summary(sigma <= max_sigma_m), "max_sigma_m": max_sigma_m}
 
 
 def synthesise_observations(
@@ -178,7 +279,7 @@ def synthesise_observations(
 
     # landmarks ------------------------------------------------------------------------------------------
     lm = landmarks
-    n = lm.n_candidates
+    n = lm.n_candidates if lm.per_m is None else max(1, round(lm.per_m * total))
     si = np.sort(rng.uniform(0.0, total, n))
     rover, h = rover_at(si)
     r = np.exp(rng.uniform(math.log(lm.range_m[0]), math.log(lm.range_m[1]), n))
@@ -212,10 +313,23 @@ def synthesise_observations(
     ok = inside(pxy)
     pxy, ti = pxy[ok], ti[ok]
     grad = terrain.gradient(pxy[:, 0], pxy[:, 1])
-    # 2.3 deg on the slope angle of each component: tan-space std sigma / cos^2(theta)
+    # 2.3 deg on the slope angle of each component: tan-space std sigma / cos^2(theta); plus the rover's
+    # attitude error at the time of the sample, a Gauss-Markov tilt along the path shared by all samples then
     theta = np.arctan(grad)
-    sig = np.radians(sp.sigma_deg) / np.cos(theta) ** 2
-    noisy = np.tan(theta + np.radians(sp.sigma_deg) * rng.normal(size=grad.shape))
+    tilt = np.zeros((ti.size, 2))
+    if sp.attitude_sigma_deg > 0:
+        knots = np.arange(0.0, total + 1.0, 1.0)
+        phi = math.exp(-1.0 / sp.attitude_corr_m)
+        drive = rng.normal(size=(knots.size, 2)) * math.sqrt(1.0 - phi**2)
+        proc = np.empty_like(drive)
+        proc[0] = rng.normal(size=2)
+        for i in range(1, knots.size):
+            proc[i] = phi * proc[i - 1] + drive[i]
+        proc *= math.radians(sp.attitude_sigma_deg)
+        tilt = np.column_stack([np.interp(ti, knots, proc[:, 0]), np.interp(ti, knots, proc[:, 1])])
+    sig_rad = math.hypot(math.radians(sp.sigma_deg), math.radians(sp.attitude_sigma_deg))
+    sig = sig_rad / np.cos(theta) ** 2
+    noisy = np.tan(theta + tilt + np.radians(sp.sigma_deg) * rng.normal(size=grad.shape))
     return SyntheticObservations(
         landmark_mean_m=mean,
         landmark_cov_m2=cov,
@@ -225,6 +339,7 @@ def synthesise_observations(
         slope_dzdxy=noisy,
         slope_var=sig**2,
         slope_path_frac=ti / total,
+        slope_error_correlation=sp.error_correlation,
     )
 
 
@@ -256,10 +371,23 @@ class TerrainEvalConfig:
     mean: str = "plane"
     #: prior std of the mean plane's (offset [m], gradient [m/m]), marginalised; None: a fixed plane
     mean_prior_std: tuple[float, float] | None = (100.0, 0.5)
+    #: with the regional prior: the plane gradient's prior is N(0, gradient_rms^2) of the regional windows
+    #: (:func:`regional_prior`) instead of a vague one centred on the elevations' own plane
+    regional_gradient_prior: bool = True
+    #: refits of the hyperparameters about the generalised-least-squares plane of the previous fit (which
+    #: uses the slopes too); 0: the fit holds the elevations' least-squares plane fixed
+    plane_refits: int = 1
+    #: lower bound of the fitted slope noise scale: the stated node variance includes the attitude error,
+    #: which is correlated across neighbouring nodes, so a white-noise fit reads it as terrain and scales it down
+    min_slope_noise_scale: float = 0.0
+    #: fit the two noise scales (eq 75); False keeps the stated landmark and slope variances
+    fit_noise: bool = True
     fit_max_iter: int = 40
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
-    selection: LandmarkSelection = field(default_factory=LandmarkSelection)
+    #: 1-sigma <= 5 m as in the thesis; no initial-range test: the SLAM archive at 0.07 landmarks per metre has
+    #: no redundant near landmarks to drop (use LandmarkSelection() with LandmarkSynthesis.thesis_density())
+    selection: LandmarkSelection = field(default_factory=lambda: LandmarkSelection(min_init_range_m=0.0))
     max_basis: int = 9000
     sweep: bool = True
     figures: bool = True
@@ -285,22 +413,30 @@ def regional_prior(
     is taken (windows differ by orders of magnitude: a valley wall beside the glacier); the SE
     variogram ``v (1 - exp(-h^2 / (2 l^2)))`` is fitted on lags in ``lags_m``.
 
+    The windows' least-squares tilts give the prior of the map's plane gradient: ``gradient_rms``, the
+    RMS of their gradient components (about 0; a site-sized window of this terrain is tilted by about
+    that much), which keeps a plane fitted to a few hundred metres of traverse from extrapolating a
+    local gradient across the site as if any tilt up to 0.5 m/m were as likely.
+
     Returns
     -------
     dict
-        ``variance_m2``, ``lengthscale_m``, ``n_windows``, ``residual_std_m`` (mean over windows).
+        ``variance_m2``, ``lengthscale_m``, ``n_windows``, ``residual_std_m`` (mean over windows),
+        ``gradient_rms`` [m/m].
     """
     half = 0.5 * window_m
     ax = np.arange(-half + 0.5 * cell_m, half, cell_m)
     gx, gy = np.meshgrid(ax, ax)
     a = np.column_stack([np.ones(gx.size), gx.ravel(), gy.ravel()])
     kmax = int(lags_m[1] // cell_m)
-    gammas, resid_var = [], []
+    gammas, resid_var, tilts = [], [], []
     terrains = terrain if isinstance(terrain, (list, tuple)) else [terrain]
     for t in terrains:
         for cx, cy in np.asarray(centres_xy_m, dtype=np.float64).reshape(-1, 2):
             z = np.asarray(t.elevation(gx + cx, gy + cy), dtype=np.float64)
-            r = (z.ravel() - a @ np.linalg.lstsq(a, z.ravel(), rcond=None)[0]).reshape(z.shape)
+            coef = np.linalg.lstsq(a, z.ravel(), rcond=None)[0]
+            tilts.append(coef[1:])
+            r = (z.ravel() - a @ coef).reshape(z.shape)
             resid_var.append(float(r.var()))
             gammas.append([0.25 * (np.mean((r[:, k:] - r[:, :-k]) ** 2) + np.mean((r[k:] - r[:-k]) ** 2))
                            for k in range(1, kmax + 1)])
@@ -319,7 +455,8 @@ def regional_prior(
         if sse < best[0]:
             best = (sse, v, float(l))
     return {"variance_m2": best[1], "lengthscale_m": best[2], "n_windows": n,
-            "residual_std_m": float(np.sqrt(np.mean(resid_var)))}
+            "residual_std_m": float(np.sqrt(np.mean(resid_var))),
+            "gradient_rms": float(np.sqrt(np.mean(np.square(tilts))))}
 
 
 def _training_terrain(cfg: TerrainEvalConfig) -> tuple[TrueTerrain | list[TrueTerrain], FloatArray, str]:
@@ -334,9 +471,9 @@ def _training_terrain(cfg: TerrainEvalConfig) -> tuple[TrueTerrain | list[TrueTe
         return site.background, centres, f"regional DEM: the 8 site-sized windows around the site"
     from arcticnav.sim.terrain import generate
 
-    seeds = [cfg.seed + 1000 + k for k in range(3)]
+    seeds = [cfg.seed + 1000 + k for k in range(8)]  # as many windows as around a real site
     sites = [generate(cfg.preset, seed=s, size_m=cfg.site_size_m, cell_m=1.0).drivable for s in seeds]
-    return sites, np.zeros((1, 2)), f"3 other {cfg.preset} sites (seeds {seeds})"
+    return sites, np.zeros((1, 2)), f"8 other {cfg.preset} sites (seeds {seeds[0]}-{seeds[-1]})"
 
 
 def _load_site(cfg: TerrainEvalConfig):
@@ -377,19 +514,34 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
     t0 = time.perf_counter()
     kernel, se, sd = initial_kernel(cfg), 1.0, 1.0
     fixed_l, fixed_v = cfg.fixed_lengthscales, None
+    prior_std, centre = cfg.mean_prior_std, None
     if regional is not None:
         kernel = kernel + SquaredExponential(regional["variance_m2"], regional["lengthscale_m"])
         n = len(kernel.parts)
         fixed_l = tuple(cfg.fixed_lengthscales or (False,) * (n - 1)) + (True,)
         fixed_v = (False,) * (n - 1) + (True,)
+        if cfg.regional_gradient_prior and cfg.mean == "plane" and prior_std is not None:
+            prior_std, centre = (prior_std[0], regional["gradient_rms"]), (0.0, 0.0)
+
+    def build(kernel, se: float, sd: float) -> TerrainGP:
+        return TerrainGP(kernel, mean=cfg.mean, solver=cfg.solver, domain=bounds, elevation_noise_scale=se,
+                         slope_noise_scale=sd, max_basis=cfg.max_basis, mean_prior_std=prior_std,
+                         mean_prior_gradient=centre).fit(elevations=elev, slopes=slopes)
+
     if cfg.optimize:
-        res = fit_hyperparameters(elev, slopes, kernel=kernel, solver=cfg.solver, mean=cfg.mean,
-                                  fixed_lengthscales=fixed_l, fixed_variances=fixed_v, max_iter=cfg.fit_max_iter)
-        kernel, se, sd = res.kernel, res.elevation_noise_scale, res.slope_noise_scale
-    gp = TerrainGP(kernel, mean=cfg.mean, solver=cfg.solver, domain=bounds, elevation_noise_scale=se,
-                   slope_noise_scale=sd, max_basis=cfg.max_basis, mean_prior_std=cfg.mean_prior_std)
-    gp.fit(elevations=elev, slopes=slopes)
-    return gp, time.perf_counter() - t0
+        gradient = None
+        for k in range(1 + (cfg.plane_refits if cfg.mean == "plane" else 0)):
+            if k:
+                # the map's plane: the GLS one of the last fit, slopes included (its gradient), held fixed
+                gradient = build(kernel, se, sd).mean_surface[1]
+            res = fit_hyperparameters(elev, slopes, kernel=kernel, solver=cfg.solver, mean=cfg.mean,
+                                      mean_gradient=gradient, elevation_noise_scale=se, slope_noise_scale=sd,
+                                      fit_noise=cfg.fit_noise,
+                                      fixed_lengthscales=fixed_l, fixed_variances=fixed_v,
+                                      max_iter=cfg.fit_max_iter)
+            kernel, se, sd = res.kernel, res.elevation_noise_scale, max(res.slope_noise_scale,
+                                                                         cfg.min_slope_noise_scale)
+    return build(kernel, se, sd), time.perf_counter() - t0
 
 
 def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = None, **overrides: Any) -> dict:
@@ -464,6 +616,10 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                 "coverage_2std_hull": float(np.mean(np.abs(err[hull_mask]) <= 2.0 * grid.std[hull_mask])),
                 "coverage_2std_outside_hull": float(np.mean(np.abs(err[~hull_mask]) <= 2.0 * grid.std[~hull_mask])),
                 "rms_outside_hull_m": _score(grid.mean, truth, ~hull_mask),
+                # mean squared standardised error: 1 for an honest std in the RMS sense (the +-2 std fraction
+                # of one map is one draw of a spatially coherent error field, far from independent cells)
+                "z2_mean": float(np.mean((err / grid.std) ** 2)),
+                "z2_mean_hull": float(np.mean((err[hull_mask] / grid.std[hull_mask]) ** 2)),
                 "median_std_hull_m": float(np.median(grid.std[hull_mask])),
                 "median_std_outside_hull_m": float(np.median(grid.std[~hull_mask])),
                 "kernel": _kernel_summary(gp.kernel_),

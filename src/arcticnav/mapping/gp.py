@@ -564,12 +564,14 @@ def _mean_design(design: _Design, mean: _Mean) -> FloatArray:
     return np.concatenate([mean.value_basis(design.xy_e), mean.slope_basis(design.u_d)])
 
 
-def _fit_mean(design: _Design, kind: str) -> _Mean:
+def _fit_mean(design: _Design, kind: str, gradient: ArrayLike | None = None) -> _Mean:
     """Weighted least-squares mean fitted to the elevation observations (weights 1 / var).
 
     With ``kind="plane"`` and elevations that do not fix a plane (fewer than 3 or collinear), the
     gradient comes from the inverse-variance-weighted slope observations instead (0 without any).
-    Without elevations the offset is 0 (slopes cannot fix it).
+    Without elevations the offset is 0 (slopes cannot fix it). ``gradient`` (plane only) holds the
+    plane's gradient at a given value [m/m] and fits only the offset (a prior centre set from outside
+    the data, or a plane estimated elsewhere).
     """
     if kind not in ("plane", "constant", "zero"):
         raise ValueError(f"mean must be 'plane', 'constant' or 'zero', got {kind!r}")
@@ -580,6 +582,13 @@ def _fit_mean(design: _Design, kind: str) -> _Mean:
     if kind == "zero":
         return _Mean(kind, ref, 0.0, grad)
     w = 1.0 / design.var_e if design.n_e else np.zeros(0)
+    if kind == "plane" and gradient is not None:
+        grad = np.asarray(gradient, dtype=np.float64).reshape(2).copy()
+        if not np.all(np.isfinite(grad)):
+            raise ValueError(f"mean gradient must be finite, got {gradient!r}")
+        if design.n_e:
+            offset = float(np.sum(w * (design.z_e - (design.xy_e - ref) @ grad)) / w.sum())
+        return _Mean(kind, ref, offset, grad)
     if kind == "plane":
         plane_ok = False
         if design.n_e >= 3:
@@ -1330,10 +1339,14 @@ class TerrainGP:
     basis_factor, margin_lengthscales, max_basis :
         Scalable solver basis (see :meth:`HilbertBasis.for_region`).
     mean_prior_std : (offset_std_m, gradient_std) or None
-        Prior std of the mean's coefficients about their weighted least-squares fit: offset [m] and each
+        Prior std of the mean's coefficients about their prior centre: offset [m] and each
         gradient component [m/m]. The coefficients are marginalised (both solvers), so the posterior mean
         surface is the generalised-least-squares one and its uncertainty (growing with the distance from
         the data) is part of the predictive std. None: the fitted mean is held fixed and certain.
+    mean_prior_gradient : (2,) or None
+        Centre of the plane gradient's prior [m/m] (``mean="plane"``), e.g. 0 with ``gradient_std`` the
+        tilt of site-sized windows of a regional DEM (an informative prior from outside the data). None:
+        centred on the weighted least-squares fit to the elevations (with a vague ``gradient_std``).
 
     Notes
     -----
@@ -1353,6 +1366,7 @@ class TerrainGP:
     margin_lengthscales: float = 2.5
     max_basis: int = 6400
     mean_prior_std: tuple[float, float] | None = (100.0, 0.5)
+    mean_prior_gradient: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.kernel, (SquaredExponential, SumKernel)):
@@ -1371,6 +1385,12 @@ class TerrainGP:
                 raise ValueError(f"mean_prior_std must be (offset_std_m, gradient_std) > 0 or None, got "
                                  f"{self.mean_prior_std!r}")
             self.mean_prior_std = mp  # type: ignore[assignment]
+        if self.mean_prior_gradient is not None:
+            g = tuple(float(v) for v in np.ravel(self.mean_prior_gradient))
+            if len(g) != 2 or not all(math.isfinite(v) for v in g):
+                raise ValueError(f"mean_prior_gradient must be two finite numbers [m/m], got "
+                                 f"{self.mean_prior_gradient!r}")
+            self.mean_prior_gradient = g  # type: ignore[assignment]
         if not (math.isfinite(self.jitter) and self.jitter >= 0):
             raise ValueError(f"TerrainGP.jitter must be >= 0, got {self.jitter!r}")
         if self.domain is not None:
@@ -1391,7 +1411,7 @@ class TerrainGP:
         Recognised fields (all optional): ``variance_m2``, ``lengthscale_m`` (or ``kernel_terms``: a list of
         ``(variance_m2, lengthscale_m)`` pairs for a sum kernel), ``mean``, ``solver``,
         ``elevation_noise_scale``, ``slope_noise_scale``, ``jitter``, ``domain_m`` (xmin, xmax, ymin, ymax),
-        ``basis_factor``, ``margin_lengthscales``, ``max_basis``, ``mean_prior_std``. The intended home of these fields is a
+        ``basis_factor``, ``margin_lengthscales``, ``max_basis``, ``mean_prior_std``, ``mean_prior_gradient``. The intended home of these fields is a
         ``MappingConfig`` model in :mod:`arcticnav.config`.
         """
         get = cfg.get if isinstance(cfg, dict) else (lambda k, d=None: getattr(cfg, k, d))
@@ -1407,7 +1427,8 @@ class TerrainGP:
                    domain=get("domain_m"), basis_factor=float(get("basis_factor", 4.5)),
                    margin_lengthscales=float(get("margin_lengthscales", 2.5)),
                    max_basis=int(get("max_basis", 6400)),
-                   mean_prior_std=get("mean_prior_std", (100.0, 0.5)))
+                   mean_prior_std=get("mean_prior_std", (100.0, 0.5)),
+                   mean_prior_gradient=get("mean_prior_gradient"))
 
     # -- fitting ------------------------------------------------------------------------------------
 
@@ -1453,7 +1474,8 @@ class TerrainGP:
         return b
 
     def _solve(self, design: _Design, kernel: Kernel, se: float, sd: float):
-        mean = _fit_mean(design, self.mean)
+        centre = self.mean_prior_gradient if self.mean == "plane" else None
+        mean = _fit_mean(design, self.mean, centre)
         prior = _mean_prior(mean, self.mean_prior_std)
         if self.solver == "exact":
             return _exact_fit(design, kernel, mean, se, sd, self.jitter, prior=prior)

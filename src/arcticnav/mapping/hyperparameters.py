@@ -177,6 +177,7 @@ def fit_hyperparameters(
     *,
     kernel: Kernel | None = None,
     mean: str = "plane",
+    mean_gradient: FloatArray | tuple[float, float] | None = None,
     solver: str = "scalable",
     elevation_noise_scale: float = 1.0,
     slope_noise_scale: float = 1.0,
@@ -202,6 +203,10 @@ def fit_hyperparameters(
         Starting point (a SumKernel fits every term); default: variance of the elevations, l = 17.7 m.
     mean : {"plane", "constant", "zero"}
         Mean surface (fixed during the fit).
+    mean_gradient : (2,), optional
+        With ``mean="plane"``: hold the plane's gradient at this value [m/m] and fit only its offset to
+        the elevations (e.g. the generalised-least-squares plane of a first fit that used the slopes
+        too; default: the weighted least-squares plane of the elevations alone).
     solver : {"scalable", "exact"}
         Likelihood evaluation: reduced-rank with analytic gradients (any size) or dense Cholesky with
         finite-difference gradients (a few thousand rows at most).
@@ -231,7 +236,7 @@ def fit_hyperparameters(
     if kernel is None:
         kernel = SquaredExponential(_initial_variance(elevations), math.sqrt(315.0))
     n_parts = len(kernel.parts)
-    mean_fn = _fit_mean(design, mean)
+    mean_fn = _fit_mean(design, mean, mean_gradient if mean == "plane" else None)
     y = _residuals(design, mean_fn)
     lo = np.log([variance_bounds_m2[0], lengthscale_bounds_m[0]] * n_parts + [noise_scale_bounds[0]] * 2)
     hi = np.log([variance_bounds_m2[1], lengthscale_bounds_m[1]] * n_parts + [noise_scale_bounds[1]] * 2)
