@@ -247,3 +247,18 @@ def test_thesis_gps_weighting_in_the_filter_pulls_toward_the_fixes():
     # from a 5.7 m start error to well under half of it (selection alone cannot move the set further:
     # with no motion noise to speak of the particle set impoverishes, the thesis method's weak point)
     assert np.mean(e_h[-50:]) < 0.5 * np.hypot(4.0, 4.0)
+
+
+def test_exported_landmarks_carry_the_frame_offset_uncertainty():
+    """A landmark's world position inherits the GPS-fixed frame's error: its exported covariance must be
+    at least the shared offset filter's (here ~(2 m)^2 / 30 fixes), not only its EKF's centimetres."""
+    rng = np.random.default_rng(7)
+    frames, feats, poses, _ = synthetic_traverse(rng, duration_s=30.0, gps_sigma_m=2.0, pixel_sigma_px=0.5)
+    cfg = LocalizationConfig(particles=30, initial_yaw_deg=0.0, initial_yaw_sigma_deg=1.0, gps_sigma_rated_m=2.0)
+    result = _run(frames, feats, cfg)
+    lm = result.landmarks
+    assert len(lm) > 20
+    horizontal_var = lm.covariance_m2[:, 0, 0] + lm.covariance_m2[:, 1, 1]
+    assert np.min(horizontal_var) > 2 * (2.0**2 / 30) * 0.5
+    # and the filter's own position covariance at the end is of the same order (one shared offset)
+    assert np.min(horizontal_var) > 0.5 * np.trace(result.trajectory.position_cov_m2[-1][:2, :2]) * 0.5

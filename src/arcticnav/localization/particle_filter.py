@@ -186,7 +186,9 @@ class SlamResult:
     pose, ``position_cov_m2`` and ``attitude_cov_rad2`` from the particle spread.
     ``landmarks``: every landmark observed at least ``min_observations_export`` times and not at
     infinity, as the particle-weighted mean estimate when it left the active set (culled, dropped, or
-    at the end), world ENU. ``diagnostics``: per-frame arrays (``ess``, ``active_landmarks``,
+    at the end), world ENU; its covariance is the landmark EKFs' plus their spread over particles plus
+    the shared frame offset's (``gps_fusion="eskf"``), which every landmark of that time shares.
+    ``diagnostics``: per-frame arrays (``ess``, ``active_landmarks``,
     ``associated``, ``features``, ``resampled``, ``ms_per_frame``) and scalars (``initial_yaw_rad``,
     ``initial_yaw_sigma_rad``, ``init_frames``, ``bad_frames``). ``odometric``: the same weighted mean
     in the odometric frame, i.e. before the shared GPS corrections of ``gps_fusion="eskf"`` (what vision
@@ -654,6 +656,8 @@ class ParticleFilter:
         dp = pos - mean[None]
         spread = np.einsum("ns,nsi,nsj->sij", wn, dp, dp)
         cov_mean = np.einsum("ns,nsij->sij", wn, cov) + spread
+        if self.gps_filter is not None:  # the world position also carries the frame's offset uncertainty
+            cov_mean = cov_mean + self.gps_filter.position_cov_m2[None]
         r0 = np.einsum("ns,ns->s", wn, np.where(np.isfinite(self.lm_range0[:, slots]), self.lm_range0[:, slots], 0))
         self._archive.append((self.slot_ids[slots].copy(), mean, cov_mean, r0))
 
