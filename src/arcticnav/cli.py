@@ -285,13 +285,15 @@ def eval_localization(
     seed: Annotated[int, typer.Option(help="random seed")] = 0,
     resume: Annotated[bool, typer.Option(help="re-use the estimates saved in OUT by an earlier run")] = False,
     cache: Annotated[Path, typer.Option(help="where the recorded traverses are cached")] = Path("out/loc_traverses"),
+    camera_hz: Annotated[float, typer.Option(help="camera rate of the recordings [Hz]")] = 2.0,
 ) -> None:
-    """Localization (thesis Figures 43-47, Table 6): SLAM vs GPS only, dead reckoning and an EKF."""
+    """Localization (thesis Figures 43-47, Table 6): SLAM vs GPS only, dead reckoning, an EKF, smoothers."""
     with _domain_errors(ctx):
         from arcticnav.eval.localization import run_localization_eval
 
         run_localization_eval(out, particles=particles, quick=quick, seed=seed, resume=resume, cache_dir=cache,
-                              gps_models=tuple(gps_model or ("white", "markov")), on_progress=typer.echo)
+                              gps_models=tuple(gps_model or ("white", "markov")), on_progress=typer.echo,
+                              camera_rate_hz=camera_hz)
         typer.echo(f"wrote {out / 'metrics.json'}")
 
 

@@ -272,3 +272,11 @@ def test_gps_information_bound_of_known_fix_errors() -> None:
     assert b["smoothed_ape_m"] == pytest.approx(2.0 / 21)  # one unpaired +2 over 21 fixes
     assert b["causal_ape_mean_m"] > b["smoothed_ape_m"]  # the running mean starts at a single fix
     assert gps_information_bound(truth, []) == {}
+
+
+def test_traverse_cache_names_keep_the_default_rate_and_separate_others() -> None:
+    from arcticnav.eval.localization import traverse_dir
+
+    site = SITES[0]
+    assert traverse_dir(Path("c"), site, "white") == Path("c") / f"{site.name}_white"  # existing caches stay valid
+    assert traverse_dir(Path("c"), site, "white", 5.0) == Path("c") / f"{site.name}_white_5hz"

@@ -84,22 +84,28 @@ GPS_SIGMA_M = 10.0
 GPS_TAU_S = 120.0
 
 
-def traverse_dir(cache_dir: Path, site: SiteSpec, gps_model: str) -> Path:
-    """Cache location of a site's recording under one GPS error model."""
-    return Path(cache_dir) / f"{site.name}_{gps_model}"
+def traverse_dir(cache_dir: Path, site: SiteSpec, gps_model: str, camera_rate_hz: float = CAMERA_RATE_HZ) -> Path:
+    """Cache location of a site's recording under one GPS error model (and camera rate, if not the
+    study's default)."""
+    rate = "" if camera_rate_hz == CAMERA_RATE_HZ else f"_{camera_rate_hz:g}hz"
+    return Path(cache_dir) / f"{site.name}_{gps_model}{rate}"
 
 
 def ensure_traverse(
-    cache_dir: Path, site: SiteSpec, gps_model: str, *, progress: Callable[[float], None] | None = None
+    cache_dir: Path, site: SiteSpec, gps_model: str, *, progress: Callable[[float], None] | None = None,
+    camera_rate_hz: float = CAMERA_RATE_HZ,
 ) -> Path:
     """The recorded traverse of ``site`` with GPS error model ``gps_model``; recorded if not cached.
 
-    Camera at :data:`CAMERA_RATE_HZ`, cruise :data:`CRUISE_SPEED_MPS`, GPS 1 Hz, sigma 10 m, Gauss-Markov
-    correlation time 120 s. The duration is the site distance over the cruise speed (+2 %).
+    Camera at ``camera_rate_hz`` (default :data:`CAMERA_RATE_HZ`), cruise :data:`CRUISE_SPEED_MPS`, GPS
+    1 Hz, sigma 10 m, Gauss-Markov correlation time 120 s. The duration is the site distance over the
+    cruise speed (+2 %).
     """
+    if not camera_rate_hz > 0:
+        raise ValueError(f"camera_rate_hz must be positive, got {camera_rate_hz}")
     if gps_model not in ("white", "markov"):
         raise ValueError(f"gps_model must be 'white' or 'markov', got {gps_model!r}")
-    out = traverse_dir(cache_dir, site, gps_model)
+    out = traverse_dir(cache_dir, site, gps_model, camera_rate_hz)
     if is_complete(out):
         return out
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -110,7 +116,7 @@ def ensure_traverse(
         world=site.world, seed=site.seed, duration_s=round(1.02 * site.distance_m / CRUISE_SPEED_MPS, 1),
         cruise_speed_mps=CRUISE_SPEED_MPS,
         gps=GpsConfig(rate_hz=1.0, model=gps_model, sigma_m=GPS_SIGMA_M, markov_tau_s=GPS_TAU_S),
-        camera=CameraConfig(rate_hz=CAMERA_RATE_HZ),
+        camera=CameraConfig(rate_hz=camera_rate_hz),
     )
     record_traverse(config, out, path=site.path, overwrite=True, progress=progress)
     return out
@@ -745,6 +751,7 @@ def run_localization_eval(
     slam_config: Any = None,
     resume: bool = False,
     gps_seeds: Sequence[int] = (),
+    camera_rate_hz: float = CAMERA_RATE_HZ,
 ) -> dict[str, Any]:
     """The localization study (module docstring); returns the metrics written to ``metrics.json``.
 
@@ -766,6 +773,8 @@ def run_localization_eval(
         after every estimator run) instead of running the estimator again.
     gps_seeds : extra receiver seeds for a Monte Carlo over GPS errors on the first site
         (:func:`resimulate_gps`, no re-rendering), summarised under ``metrics["gps_monte_carlo"]``.
+    camera_rate_hz : camera rate of the recordings (default 2 Hz; other rates are cached separately).
+        The SLAM's feature map associates far more features at 5 Hz (docs/localization.md).
     """
     say = on_progress or (lambda message: None)
     out = Path(out_dir)
@@ -796,7 +805,7 @@ def run_localization_eval(
     config = {
         "sites": [asdict(s) for s in chosen], "gps_models": list(gps_models), "estimators": names,
         "particles": particles, "seed": seed, "quick": quick, "cache_dir": str(cache),
-        "camera_rate_hz": CAMERA_RATE_HZ, "cruise_speed_mps": CRUISE_SPEED_MPS, "gps_sigma_m": GPS_SIGMA_M,
+        "camera_rate_hz": camera_rate_hz, "cruise_speed_mps": CRUISE_SPEED_MPS, "gps_sigma_m": GPS_SIGMA_M,
         "gps_markov_tau_s": GPS_TAU_S, "gps_rate_hz": 1.0, "rpe_delta_m": 10.0,
         "slam_config": slam_config.model_dump(mode="json") if hasattr(slam_config, "model_dump") else None,
     }
@@ -807,7 +816,7 @@ def run_localization_eval(
     for site in chosen:
         for model in gps_models:
             say(f"{site.name}/{model}: traverse")
-            traverse = ensure_traverse(cache, site, model)
+            traverse = ensure_traverse(cache, site, model, camera_rate_hz=camera_rate_hz)
             truth = load_truth(traverse)
             frames = load_sensor_frames(traverse)
             gps_xy = np.array([f.position_enu_m[:2] for fr in frames for f in fr.gps if f.valid]).reshape(-1, 2)
@@ -874,7 +883,8 @@ def run_localization_eval(
                          ellipse_every=max(1, len(frames) // 25))
     if gps_seeds:
         metrics["gps_monte_carlo"] = gps_monte_carlo(
-            ensure_traverse_pair(cache, chosen[0], gps_models), gps_seeds, names, particles=particles, seed=seed,
+            ensure_traverse_pair(cache, chosen[0], gps_models, camera_rate_hz), gps_seeds, names, particles=particles,
+            seed=seed,
             slam_config=slam_config, say=say, site=chosen[0].name,
         )
         _write_json_atomic(out / "metrics.json", metrics)
@@ -884,9 +894,10 @@ def run_localization_eval(
     return metrics
 
 
-def ensure_traverse_pair(cache: Path, site: SiteSpec, gps_models: Sequence[str]) -> dict[str, Path]:
+def ensure_traverse_pair(cache: Path, site: SiteSpec, gps_models: Sequence[str],
+                         camera_rate_hz: float = CAMERA_RATE_HZ) -> dict[str, Path]:
     """The cached recordings of ``site`` under each GPS model."""
-    return {model: ensure_traverse(cache, site, model) for model in gps_models}
+    return {model: ensure_traverse(cache, site, model, camera_rate_hz=camera_rate_hz) for model in gps_models}
 
 
 _MC_KEYS = ("ape_mean_m", "ape_xy_mean_m", "rpe10_mean_m", "coverage95", "yaw_median_deg")
