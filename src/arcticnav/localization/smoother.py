@@ -78,20 +78,17 @@ def _drot(theta: float) -> FloatArray:
     return np.array([[-s, -c, 0.0], [c, -s, 0.0], [0.0, 0.0, 0.0]])
 
 
-def _assign_fixes(t_s: FloatArray, fixes: Iterable[GpsFix]) -> list[list[GpsFix]]:
-    """Usable fixes per frame: fix j goes to the first frame at or after its time (the last frame gets
-    the ones after it), so a causal pass at frame k has seen exactly the fixes up to ``t_k``."""
-    per_frame: list[list[GpsFix]] = [[] for _ in range(len(t_s))]
+def _assign_fixes(t_s: FloatArray, v: FloatArray, fixes: Iterable[GpsFix]) -> list[list[tuple[GpsFix, FloatArray]]]:
+    """Usable fixes per frame with their odometric lever arms: fix j goes to the first frame k at or after
+    its time (the last frame gets the ones after it), so a causal pass at frame k has seen exactly the
+    fixes up to ``t_k``; the lever is ``v(t_j) - v_k``, the odometric displacement back to the fix."""
+    per_frame: list[list[tuple[GpsFix, FloatArray]]] = [[] for _ in range(len(t_s))]
     for fix in fixes:
         if usable(fix) and np.isfinite(fix.t_s):
             k = min(int(np.searchsorted(t_s, fix.t_s - 1e-9, side="left")), len(t_s) - 1)
-            per_frame[k].append(fix)
+            at_fix = np.array([np.interp(fix.t_s, t_s, v[:, i]) for i in range(3)])
+            per_frame[k].append((fix, at_fix - v[k]))
     return per_frame
-
-
-def _odometric_at(odometric: Trajectory, t_s: float) -> FloatArray:
-    t, p = odometric.t_s, odometric.position_m
-    return np.array([np.interp(t_s, t, p[:, i]) for i in range(3)])
 
 
 def fuse_gps(
@@ -124,7 +121,7 @@ def fuse_gps(
         raise ValueError("fuse_gps: odometric times must be finite and non-decreasing, positions finite")
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
-    per_frame = _assign_fixes(t, fixes)
+    per_frame = _assign_fixes(t, v, fixes)
     yaw_drift = np.full(k_count, config.drift_yaw_sigma_rad_per_sqrt_m)
     if compass is not None:
         measured = np.asarray(compass, dtype=bool)
@@ -135,8 +132,7 @@ def fuse_gps(
     yaw = np.unwrap(np.array([quat_to_euler(q)[2] for q in odometric.orientation_wxyz]))
     lin: FloatArray | None = None
     for _ in range(iterations):
-        passes = _forward(t, v, np.diff(yaw), yaw_drift, per_frame, config, layout, lin, initial_yaw_sigma_rad,
-                          odometric)
+        passes = _forward(t, v, np.diff(yaw), yaw_drift, per_frame, config, layout, lin, initial_yaw_sigma_rad)
         means, covs, pred_means, pred_covs, jacobians, log_lik = passes
         smooth_m, smooth_p = _rts(means, covs, pred_means, pred_covs, jacobians)
         lin = smooth_m
@@ -175,9 +171,9 @@ class _Layout:
 
 
 def _forward(
-    t: FloatArray, v: FloatArray, dyaw: FloatArray, yaw_drift: FloatArray, per_frame: list[list[GpsFix]],
-    config: LocalizationConfig,
-    layout: _Layout, lin: FloatArray | None, yaw_sigma0: float, odometric: Trajectory,
+    t: FloatArray, v: FloatArray, dyaw: FloatArray, yaw_drift: FloatArray,
+    per_frame: list[list[tuple[GpsFix, FloatArray]]], config: LocalizationConfig, layout: _Layout,
+    lin: FloatArray | None, yaw_sigma0: float,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, float]:
     """Extended Kalman filter over the frames, linearised at ``lin`` (None: at the running estimate);
     returns the filtered and predicted moments, the transition Jacobians and the innovation
@@ -231,8 +227,7 @@ def _forward(
             m, p = pred, f @ p @ f.T + q
             jacobians[k - 1] = f
         pred_means[k], pred_covs[k] = m, p
-        for fix in per_frame[k]:
-            lever = _odometric_at(odometric, fix.t_s) - v[k]
+        for fix, lever in per_frame[k]:
             th = m[3] if lin is None else lin[k, 3]
             h = np.zeros((3, dim))
             h[:, :3] = np.eye(3)
