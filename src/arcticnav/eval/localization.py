@@ -424,6 +424,14 @@ def smoothed_odometry(frames: list[Frame], config: Any) -> Trajectory:
     return fuse_gps(track, [g for f in frames for g in f.gps], config).smoothed
 
 
+def smoothed_slam(odometric: Trajectory, compass: Any, frames: list[Frame], config: Any) -> Trajectory:
+    """``slam_smoothed``: the filter's odometric trajectory (and its per-frame compass flags, or None)
+    fused with every fix of ``frames`` by the smoother."""
+    from arcticnav.localization.smoother import fuse_gps
+
+    return fuse_gps(odometric, [g for f in frames for g in f.gps], config, compass=compass).smoothed
+
+
 def gps_information_bound(truth: Trajectory, frames: list[Frame]) -> dict[str, float]:
     """Mean position error of an oracle that knows the true trajectory up to a constant offset, which it
     estimates from the fixes: the running mean of (fix - truth) up to each frame (causal) or over the
@@ -484,7 +492,6 @@ def run_estimator(
     elif name in ("slam", "slam_smoothed"):
         from arcticnav.io.bag import open_traverse
         from arcticnav.localization.particle_filter import localize
-        from arcticnav.localization.smoother import fuse_gps
 
         source = stream if stream is not None else open_traverse(traverse_path)
         result = localize(source, cfg, rng=np.random.default_rng(seed))
@@ -494,8 +501,7 @@ def run_estimator(
             save_estimate(odometric_out, result.odometric)
             np.save(odometric_out.with_suffix(".compass.npy"), np.asarray(compass, dtype=bool))
         if name == "slam_smoothed":
-            fixes = [g for f in (frames or load_sensor_frames(traverse_path)) for g in f.gps]
-            traj = fuse_gps(result.odometric, fixes, cfg, compass=compass).smoothed
+            traj = smoothed_slam(result.odometric, compass, frames or load_sensor_frames(traverse_path), cfg)
         if landmarks_csv is not None:
             from arcticnav.io.trajectory import write_landmarks_csv
 
@@ -840,14 +846,11 @@ def run_localization_eval(
                     traj = load_estimate(saved)
                     info = json.loads(saved.with_suffix(".json").read_text())
                 elif name == "slam_smoothed" and (run_dir / "slam_odometric.npz").is_file() and "slam" in estimates:
-                    from arcticnav.localization.smoother import fuse_gps
-
                     say(f"{site.name}/{model}: {name} (smoothing the filter's odometric trajectory)")
                     t0 = time.perf_counter()
                     cfg = slam_config if slam_config is not None else _slam_config(particles, model)
-                    fixes = [g for f in frames for g in f.gps]
-                    traj = fuse_gps(load_estimate(run_dir / "slam_odometric.npz"), fixes, cfg,
-                                    compass=load_compass(run_dir / "slam_odometric.npz")).smoothed
+                    odometric_path = run_dir / "slam_odometric.npz"
+                    traj = smoothed_slam(load_estimate(odometric_path), load_compass(odometric_path), frames, cfg)
                     info = {"runtime_s": time.perf_counter() - t0, "smoothed_from": "slam_odometric.npz"}
                     save_estimate(saved, traj)
                     saved.with_suffix(".json").write_text(json.dumps(info, indent=1))
@@ -932,11 +935,8 @@ def gps_monte_carlo(
                 say(f"monte carlo {site}/{model} gps seed {gps_seed}: {name}")
                 try:
                     if name == "slam_smoothed" and odometric is not None:  # the slam run's, smoothed
-                        from arcticnav.localization.smoother import fuse_gps
-
                         cfg = slam_config if slam_config is not None else _slam_config(particles, model)
-                        traj = fuse_gps(odometric[0], [g for f in redrawn for g in f.gps], cfg,
-                                        compass=odometric[1]).smoothed
+                        traj = smoothed_slam(*odometric, redrawn, cfg)
                     else:
                         stream = None
                         if name in ("slam", "slam_smoothed"):
