@@ -274,6 +274,30 @@ def test_gps_information_bound_of_known_fix_errors() -> None:
     assert gps_information_bound(truth, []) == {}
 
 
+def test_gps_information_bound_heading_is_the_rotation_of_the_fixes() -> None:
+    """Fixes = the true path turned by 3 deg about a point and shifted: the oracle's heading error is
+    3 deg from the second fix on; a pure shift gives no heading error."""
+    from arcticnav.types import Frame, GpsFix
+
+    truth = line(41)
+    truth.position_m[20:, 1] = 0.5 * np.arange(21)  # an L-shaped path: the heading is fixed by both legs
+    a = np.radians(3.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+    def frames_with(positions):
+        return [Frame(k, float(t), np.zeros((1, 1, 3), np.uint8), None, None,
+                      [GpsFix(float(t), 0.0, 0.0, 0.0, positions[k], np.eye(3), 1.0, 1.6)], [], [])
+                for k, t in enumerate(truth.t_s)]
+
+    turned = (truth.position_m - [4.0, 1.0, 0.0]) @ rot.T + [7.0, -2.0, 0.5]
+    b = gps_information_bound(truth, frames_with(turned))
+    assert b["smoothed_yaw_deg"] == pytest.approx(3.0, abs=1e-9)
+    assert b["causal_yaw_median_deg"] == pytest.approx(3.0, abs=1e-6)
+    b = gps_information_bound(truth, frames_with(truth.position_m + [7.0, -2.0, 0.5]))
+    assert b["smoothed_yaw_deg"] == pytest.approx(0.0, abs=1e-9)
+    assert b["causal_yaw_median_deg"] == pytest.approx(0.0, abs=1e-6)
+
+
 def test_traverse_cache_names_keep_the_default_rate_and_separate_others() -> None:
     from arcticnav.eval.localization import traverse_dir
 

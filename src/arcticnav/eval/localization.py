@@ -16,7 +16,8 @@ compares them with the simulator's ``/truth/pose``:
   odometric trajectory, every fix informing every pose, what a log gives afterwards). Each run also
   records ``_gps_information_bound``: the error of an oracle that knows the true path up to a constant
   offset and estimates it from the same fixes (causal and whole-log), the floor that no estimator
-  whose frame only the GPS fixes can beat on that draw.
+  whose frame only the GPS fixes can beat on that draw, and the heading error of that oracle when it
+  also fits the heading (the floor of the yaw error without a heading sensor).
 * metrics (pure functions, no alignment since GPS fixes the frame): APE mean/median/RMSE/max (3D and
   horizontal), RPE over 10 m of travelled distance, roll/pitch/yaw errors, the horizontal 95 %
   confidence radius from ``position_cov_m2`` (chi-square 2 dof, 5.991) and the fraction of frames whose
@@ -444,9 +445,9 @@ def gps_information_bound(truth: Trajectory, frames: list[Frame]) -> dict[str, f
     if not fixes:
         return {}
     tf = np.array([f.t_s for f in fixes])
-    err = np.array([f.position_enu_m for f in fixes]) - np.column_stack(
-        [np.interp(tf, truth.t_s, truth.position_m[:, k]) for k in range(3)]
-    )
+    fix_enu = np.array([f.position_enu_m for f in fixes])
+    truth_at_fix = np.column_stack([np.interp(tf, truth.t_s, truth.position_m[:, k]) for k in range(3)])
+    err = fix_enu - truth_at_fix
     running = np.cumsum(err, axis=0) / np.arange(1, len(err) + 1)[:, None]
     seen = np.searchsorted(tf, truth.t_s, side="right") - 1
     causal = running[seen[seen >= 0]]
@@ -456,6 +457,23 @@ def gps_information_bound(truth: Trajectory, frames: list[Frame]) -> dict[str, f
         "causal_ape_xy_mean_m": float(np.mean(np.linalg.norm(causal[:, :2], axis=1))),
         "smoothed_ape_m": float(np.linalg.norm(total)),
         "smoothed_ape_xy_m": float(np.linalg.norm(total[:2])),
+        **_heading_bound(truth_at_fix[:, :2], fix_enu[:, :2], seen),
+    }
+
+
+def _heading_bound(truth_xy: FloatArray, fix_xy: FloatArray, seen: IntArray) -> dict[str, float]:
+    """Heading error of the oracle of :func:`gps_information_bound` when it also fits the heading: the
+    rotation of the 2-D rigid (Kabsch) fit of the true path at the fix times to the fixes seen so far
+    (causal, median over frames after the second fix) or to all of them (whole log). Its yaw error is
+    that rotation: the truth is in the world frame already."""
+    n = np.arange(1, len(fix_xy) + 1, dtype=np.float64)[:, None, None]
+    sum_a, sum_b = np.cumsum(truth_xy, axis=0)[:, :, None], np.cumsum(fix_xy, axis=0)[:, None, :]
+    cross = np.cumsum(truth_xy[:, :, None] * fix_xy[:, None, :], axis=0) - sum_a * sum_b / n
+    theta = np.abs(np.arctan2(cross[:, 0, 1] - cross[:, 1, 0], cross[:, 0, 0] + cross[:, 1, 1]))
+    causal = theta[seen[seen >= 1]]  # one fix fixes no heading
+    return {
+        "causal_yaw_median_deg": float(np.degrees(np.median(causal))) if causal.size else float("nan"),
+        "smoothed_yaw_deg": float(np.degrees(theta[-1])),
     }
 
 
@@ -665,6 +683,11 @@ def check_targets(runs: dict[str, dict[str, dict[str, Any]]], *, estimator: str 
         key = "smoothed_ape_m" if estimator in SMOOTHED_ESTIMATORS else "causal_ape_mean_m"
         if key in bound:  # what an oracle with perfect relative motion gets from the same fixes
             out["white_ape_information_bound_m"] = bound[key]
+        # the same oracle's heading fitted to the fixes (white GPS only: with correlated errors a
+        # least-squares fit is not the best use of the fixes, and the filter beats it on some runs)
+        key = "smoothed_yaw_deg" if estimator in SMOOTHED_ESTIMATORS else "causal_yaw_median_deg"
+        if key in bound:
+            out["white_yaw_information_bound_deg"] = bound[key]
     if markov and ref:
         ratio = markov["ape_m"]["mean"] / ref["ape_m"]["mean"]
         out["markov_ape_ratio_le_0.7"] = verdict(ratio, bool(ratio <= 0.7))
