@@ -174,6 +174,35 @@ def test_perfect_odometry_and_no_noise_reproduce_the_true_path():
     assert np.all(np.isfinite(lm.covariance_m2))
 
 
+def test_archive_sink_takes_the_culled_landmarks_and_keeps_none():
+    """With an ``archive_sink`` the filter hands every culled landmark over and keeps none (flat memory);
+    sink batches plus the still-active landmarks equal the in-memory archive of the same run."""
+    from arcticnav.localization.particle_filter import ParticleFilter
+
+    frames, feats, poses, _ = synthetic_traverse(np.random.default_rng(1), duration_s=10.0, yaw_rate_radps=0.3)
+    cfg = LocalizationConfig(particles=10, accelerometer=False, **KNOWN_START, **NOISELESS)
+
+    def run(sink):
+        pf = ParticleFilter(cfg, CAMERA, CAMERA_IN_BASE, rng=np.random.default_rng(0),
+                            initial_position_m=poses[0].position_m, initial_position_cov_m2=np.eye(3) * 1e-8,
+                            initial_orientation_wxyz=poses[0].orientation_wxyz, initial_attitude_sigma_rad=np.zeros(3),
+                            t0_s=frames[0].t_s, archive_sink=sink)
+        for frame, fe in zip(frames, feats):
+            pf.step(frame, fe)
+        return pf
+
+    kept = run(None)
+    batches = []
+    streamed = run(batches.append)
+    assert kept.archived_count > 20 and streamed.archived_count == kept.archived_count  # the turn culls
+    assert streamed._archive == [] and sum(len(b) for b in batches) == streamed.archived_count
+    ids = np.concatenate([b.ids for b in batches] + [streamed.landmark_map().ids])
+    full = kept.landmark_map()
+    np.testing.assert_array_equal(ids, full.ids)
+    np.testing.assert_allclose(np.concatenate([b.position_m for b in batches] + [streamed.landmark_map().position_m]),
+                               full.position_m)
+
+
 def test_vision_and_accelerometer_track_pitch_over_hummocks():
     rng = np.random.default_rng(2)
     frames, feats, poses, _ = synthetic_traverse(rng, duration_s=12.0, pixel_sigma_px=0.5, odometry_noise_frac=0.05,
@@ -253,7 +282,7 @@ def test_exported_landmarks_carry_the_frame_offset_uncertainty():
     """A landmark's world position inherits the GPS-fixed frame's error: its exported covariance must be
     at least the shared offset filter's (here ~(2 m)^2 / 30 fixes), not only its EKF's centimetres."""
     rng = np.random.default_rng(7)
-    frames, feats, poses, _ = synthetic_traverse(rng, duration_s=30.0, gps_sigma_m=2.0, pixel_sigma_px=0.5)
+    frames, feats, _poses, _ = synthetic_traverse(rng, duration_s=30.0, gps_sigma_m=2.0, pixel_sigma_px=0.5)
     cfg = LocalizationConfig(particles=30, initial_yaw_deg=0.0, initial_yaw_sigma_deg=1.0, gps_sigma_rated_m=2.0)
     result = _run(frames, feats, cfg)
     lm = result.landmarks

@@ -28,8 +28,9 @@ Storage: landmark *slots* are shared by all particles. A slot is created for one
 and keeps that feature's descriptor; each particle holds its own estimate of it (or none) in
 preallocated ``(N, S, ...)`` arrays. Association therefore computes descriptor distances once per frame,
 and resampling is one vectorised gather of those arrays (no per-particle Python objects to copy).
-The filter state has a fixed size; only the archive of culled landmarks grows, by one row per landmark
-observed at least ``min_observations_export`` times.
+The filter state has a fixed size; only the archive of culled landmarks grows, by one row (112 bytes)
+per landmark observed at least ``min_observations_export`` times, unless an ``archive_sink`` takes the
+culled landmarks as they retire (e.g. to append them to a file): then the memory is flat.
 """
 
 from __future__ import annotations
@@ -221,6 +222,8 @@ class ParticleFilter:
     initial_orientation_wxyz : (4,) start orientation
     initial_attitude_sigma_rad : (3,) 1-sigma of roll, pitch, yaw about the body axes
     t0_s : time of the initial state
+    archive_sink : called with each batch of culled landmarks (a :class:`LandmarkMap`) instead of keeping
+        them in memory; :meth:`landmark_map` then holds only the landmarks still active
     """
 
     def __init__(
@@ -235,6 +238,7 @@ class ParticleFilter:
         initial_orientation_wxyz: FloatArray,
         initial_attitude_sigma_rad: FloatArray,
         t0_s: float = 0.0,
+        archive_sink: Callable[[LandmarkMap], None] | None = None,
     ) -> None:
         p0 = np.asarray(initial_position_m, dtype=np.float64).reshape(3)
         cov0 = np.asarray(initial_position_cov_m2, dtype=np.float64).reshape(3, 3)
@@ -292,7 +296,9 @@ class ParticleFilter:
             "visible": np.zeros((n, s), dtype=bool), "uv": np.zeros((n, s, 2)), "jac": np.zeros((n, s, 2, 3)),
             "zinv": np.zeros((n, s, 2, 2)), "logdet": np.zeros((n, s)), "behind": np.zeros((n, s), dtype=bool),
         }
-        self._archive: list[tuple[NDArray, NDArray, NDArray, NDArray]] = []
+        self._archive: list[LandmarkMap] = []
+        self._archive_sink = archive_sink
+        self._archived = 0
         # the rigid GPS corrections applied so far, composed: world <- odometric frame (yaw about z, shift)
         self._frame_yaw_rad = 0.0
         self._frame_shift_m = np.zeros(3)
@@ -637,7 +643,16 @@ class ParticleFilter:
             self.lm_active[:, alive[dead]] = False
 
     def _archive_slots(self, slots: NDArray[np.intp], was_active: NDArray[np.bool_]) -> None:
-        """Store the weighted-mean world estimate of dying slots observed often enough."""
+        """Archive the weighted-mean world estimates of dying slots (kept, or handed to the sink)."""
+        for batch in self._weighted_estimates(slots, was_active):
+            self._archived += len(batch)
+            if self._archive_sink is None:
+                self._archive.append(batch)
+            else:
+                self._archive_sink(batch)
+
+    def _weighted_estimates(self, slots: NDArray[np.intp], was_active: NDArray[np.bool_]) -> list[LandmarkMap]:
+        """The weighted-mean world estimates of ``slots`` observed often enough (none or one batch)."""
         cfg = self.config
         w = self.weights()
         rho = self.lm[:, slots, 2]
@@ -646,7 +661,7 @@ class ParticleFilter:
         total = wm.sum(axis=0)
         keep = total > 0
         if not keep.any():
-            return
+            return []
         slots, wm, total = slots[keep], wm[:, keep], total[keep]
         lm = self.lm[:, slots].copy()
         lm[..., 2] = np.maximum(lm[..., 2], MIN_EXPORT_RHO)
@@ -659,30 +674,28 @@ class ParticleFilter:
         if self.gps_filter is not None:  # the world position also carries the frame's offset uncertainty
             cov_mean = cov_mean + self.gps_filter.position_cov_m2[None]
         r0 = np.einsum("ns,ns->s", wn, np.where(np.isfinite(self.lm_range0[:, slots]), self.lm_range0[:, slots], 0))
-        self._archive.append((self.slot_ids[slots].copy(), mean, cov_mean, r0))
+        return [LandmarkMap(self.slot_ids[slots].astype(np.int64), mean, cov_mean, r0)]
 
     # ---- outputs ----------------------------------------------------------------------------------
 
     def landmark_map(self) -> LandmarkMap:
-        """Archived landmarks plus the currently active ones (weighted over particles), world ENU."""
-        alive = np.flatnonzero(self.slot_alive)
+        """Archived landmarks (none with an ``archive_sink``) plus the currently active ones (weighted over
+        particles), world ENU."""
         parts = list(self._archive)
+        alive = np.flatnonzero(self.slot_alive)
         if alive.size:
-            saved = self._archive
-            self._archive = []
-            self._archive_slots(alive, self.lm_active[:, alive])
-            parts += self._archive
-            self._archive = saved
+            parts += self._weighted_estimates(alive, self.lm_active[:, alive])
         if not parts:
             return LandmarkMap(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros(0))
         return LandmarkMap(
-            np.concatenate([p[0] for p in parts]).astype(np.int64), np.concatenate([p[1] for p in parts]),
-            np.concatenate([p[2] for p in parts]), np.concatenate([p[3] for p in parts]),
+            np.concatenate([p.ids for p in parts]), np.concatenate([p.position_m for p in parts]),
+            np.concatenate([p.covariance_m2 for p in parts]), np.concatenate([p.initial_range_m for p in parts]),
         )
 
     @property
     def archived_count(self) -> int:
-        return int(sum(len(p[0]) for p in self._archive))
+        """Landmarks archived so far (kept or handed to the ``archive_sink``)."""
+        return self._archived
 
 
 # --------------------------------------------------------------------------------------------------
