@@ -5,7 +5,9 @@ feeds the filter the projected points as features (no image processing, so this 
 alone), and reports ms per frame (process CPU time, which a loaded machine does not
 inflate, and wall time) with ``--particles`` particles and up to ``--landmarks`` active landmarks per
 particle, single-threaded, plus the process memory along a ``--distance-m`` traverse
-(flat memory means culling works). Prints and writes JSON.
+(flat memory means culling works). The culled landmarks go to an ``archive_sink`` that counts them, as
+a logger appending them to a file would (``--keep-archive``: in memory instead, growing by 112 bytes per
+exported landmark). Prints and writes JSON.
 
     python benchmarks/slam_speed.py --out out/bench/slam_speed.json
 """
@@ -29,7 +31,7 @@ import numpy as np
 from arcticnav.config import LocalizationConfig
 from arcticnav.geometry import quat_from_euler, quat_to_matrix
 from arcticnav.localization.particle_filter import ParticleFilter
-from arcticnav.types import CameraModel, Frame, GpsFix, ImuSample, Odometry, Pose
+from arcticnav.types import CameraModel, Frame, GpsFix, ImuSample, LandmarkMap, Odometry, Pose
 from arcticnav.vision.features import Features
 
 CAMERA = CameraModel.from_fovy(640, 480, 45.0)
@@ -98,6 +100,7 @@ def main() -> None:
     parser.add_argument("--speed-mps", type=float, default=0.6, help="rover speed; the camera runs at 5 Hz")
     parser.add_argument("--timed-frames", type=int, default=300, help="frames timed for the ms/frame figure")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--keep-archive", action="store_true", help="keep culled landmarks in memory")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
 
@@ -105,8 +108,15 @@ def main() -> None:
     world = PointWorld(rng, density_per_m2=3.0)
     cfg = LocalizationConfig(particles=args.particles, max_landmarks=args.landmarks,
                              max_new_landmarks=args.new_per_frame)
+    streamed = {"landmarks": 0, "bytes": 0}
+
+    def sink(batch: LandmarkMap) -> None:  # stands in for appending to landmarks.csv
+        streamed["landmarks"] += len(batch)
+        streamed["bytes"] += batch.position_m.nbytes + batch.covariance_m2.nbytes + 16 * len(batch)
+
     pf = ParticleFilter(
         cfg, CAMERA, CAMERA_IN_BASE, rng=np.random.default_rng(args.seed + 1),
+        archive_sink=None if args.keep_archive else sink,
         initial_position_m=np.array([0.0, 0.0, 0.16]), initial_position_cov_m2=np.eye(3) * 25.0,
         initial_orientation_wxyz=quat_from_euler(0, 0, 0), initial_attitude_sigma_rad=np.radians([1, 1, 3]),
     )
@@ -180,6 +190,8 @@ def main() -> None:
         "rss_mib_second_half_max": float(mem[half:, 1].max()) if half else None,
         "rss_mib_by_distance": [[round(d, 1), round(r, 1)] for d, r, _, _ in memory],
         "archived_landmarks_end": pf.archived_count,
+        "archive_in_memory": bool(args.keep_archive),
+        "archive_streamed_mib": streamed["bytes"] / 2**20,
         "archive_bytes_per_landmark": 8 * (1 + 3 + 9 + 1),
         "filter_state_mib": sum(v.nbytes for v in vars(pf).values() if isinstance(v, np.ndarray)) / 2**20,
         "wall_s": wall,
