@@ -356,7 +356,7 @@ def _golden_inputs():
     for seed in (0, 1, 2):
         img = _mountain_scene(seed)
         out.append((f"mountain{seed}-ground", np.repeat(img[..., None], 3, axis=2), {"camera": cam, "pose": pose}))
-        out.append((f"mountain{seed}-sky", img, {"mode": "sky"}))
+        out.append((f"mountain{seed}-sky", img, {"mode": "sky", "sky_cues": False}))
     return out
 
 
@@ -464,7 +464,7 @@ def test_rendered_rows_unchanged_by_the_speed_work():
     from arcticnav.eval.roi import render_site_frames
 
     image, truth, camera, pose = render_site_frames("plateau", "whiteout", seed=11, n_frames=1)[0]
-    for mode, kwargs in (("ground", {"camera": camera, "pose": pose}), ("sky", {})):
+    for mode, kwargs in (("ground", {"camera": camera, "pose": pose}), ("sky", {"sky_cues": False})):
         res = extract_horizon(image, mode=mode, **kwargs)
         golden = _decode_rows(RENDERED_GOLDEN_ROWS[mode])
         assert np.mean(np.abs(res.rows - golden) <= 1.0) >= 0.99

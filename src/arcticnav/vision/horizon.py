@@ -27,7 +27,10 @@ the normalisation constant ``alpha`` of eqs 12-13 is ``1 / (sqrt(3) * (p99 - p1)
 intensity, so the colour weights adapt to the contrast of the frame (white-out included) instead of to
 the full 0-255 range; the Gaussian kernel of eq 16 is unnormalised (peak 1). With a pose in ground
 mode a second edge pass adds long, faint edges near the predicted horizon (step 2b), and the refined
-line is moved below a thin extremal line at the boundary (:func:`_line_skip`).
+line is moved below a thin extremal line at the boundary (:func:`_line_skip`). In sky mode eqs 12-15
+take colour and the shape of the sky into account (:func:`_sky_weights`): a blue-red chroma channel
+in the band statistics, one-sided "sky-like" tests, and the checks that the region above a candidate
+is sky and that the candidate is the lowest boundary of the sky (a cloud edge has sky below it).
 
 Speed (docs/roi.md "Timing"): the hot path uses bit-exact replacements of a few library calls
 (:func:`gaussian_blur_u8`, :func:`resize_area_u8`, :func:`percentile_int`, :func:`percentile_float`)
@@ -53,6 +56,7 @@ __all__ = [
     "HorizonCandidates",
     "HorizonResult",
     "candidate_weights",
+    "chroma_image",
     "extract_horizon",
     "gaussian_blur_u8",
     "mask_from_rows",
@@ -658,6 +662,126 @@ def candidate_weights(
             "total": product}
 
 
+@numba.njit(cache=True)
+def _sky_column_shares(gray: NDArray[np.uint8], chroma: NDArray[np.uint8], g_lo: float, g_hi_ground: float,
+                       c_lo: float, c_blue: float, xi: NDArray[np.int64], yi: NDArray[np.int64]
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Sky mode's eqs 14-15 on the flipped work image (sky at the bottom), per segment over its samples:
+
+    * ``sky``: the share of sky-like pixels (``I > g_lo`` and ``C > c_lo``) from each sample down to
+      the bottom row (the sky side, towards the seed);
+    * ``ground``: the share of pixels that are sky-like and also sky-coloured (``I < g_hi_ground`` or
+      ``C > c_blue``) from the top row down to the row above the sample (the ground side).
+
+    Integer counts per column (cumulative from the bottom), as :func:`_column_share`.
+    """
+    h, w = gray.shape
+    sky_below = np.zeros((h + 1, w), np.int32)  # sky_below[y, x]: sky-like pixels in rows >= y
+    gnd_below = np.zeros((h + 1, w), np.int32)  # the same for the ground-side test
+    for y in range(h - 1, -1, -1):
+        for x in range(w):
+            v = gray[y, x]
+            c = chroma[y, x]
+            like = v > g_lo and c > c_lo
+            sky_below[y, x] = sky_below[y + 1, x] + (1 if like else 0)
+            gnd_below[y, x] = gnd_below[y + 1, x] + (1 if (like and (v < g_hi_ground or c > c_blue)) else 0)
+    s, n = xi.shape
+    sky = np.empty(s, np.float64)
+    ground = np.empty(s, np.float64)
+    for i in range(s):
+        n_sky, t_sky, n_gnd, t_gnd = 0, 0, 0, 0
+        for j in range(n):
+            y, x = yi[i, j], xi[i, j]
+            n_sky += sky_below[y, x]
+            t_sky += h - y
+            n_gnd += gnd_below[0, x] - gnd_below[y, x]
+            t_gnd += y
+        sky[i] = n_sky / max(t_sky, 1)
+        ground[i] = n_gnd / max(t_gnd, 1)
+    return sky, ground
+
+
+def chroma_image(image: NDArray[np.uint8]) -> NDArray[np.uint8] | None:
+    """Blue-red opponent colour ``C = 128 + (B - R) / 2`` (rounded, saturated) of an RGB image; None
+    for a grey one.
+
+    Clear sky is blue (Rayleigh scattering) and rock, soil and vegetation are redder than it, while
+    overcast sky, cloud and snow are all neutral (``C`` near 128): the cue separates sky from terrain
+    where colour carries that information and fades out where it does not.
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        return None
+    m = np.array([[-0.5, 0.0, 0.5, 128.0]])  # one pass over the pixels: -R/2 + B/2 + 128, saturated
+    return cv2.transform(np.ascontiguousarray(image), m)
+
+
+def _sky_weights(gray: NDArray[np.uint8], chroma: NDArray[np.uint8] | None, segments: NDArray[np.float64],
+                 weights: dict[str, NDArray[np.float64]], *, seed_stats: dict[str, float], band_px: int,
+                 alpha: float, chroma_gain: float, margins: tuple[float, float], lowest: float,
+                 above: float, ground_upper: float | None, blue: float | None
+                 ) -> dict[str, NDArray[np.float64]]:
+    """Sky-mode versions of eqs 12-15 on the flipped work image, seed in the sky (docs/roi.md,
+    "Web skyline").
+
+    * Colour (with ``chroma``, :func:`chroma_image`): the quartile distances of eqs 12-13 are taken
+      over intensity and ``chroma_gain`` x chroma, ``sqrt(|dQ_I|^2 + gain^2 |dQ_C|^2)``.
+    * Sky-like pixels (eq 14's ``A``): instead of ``Q1 < I < Q3`` of the seed, one-sided tests,
+      ``I > Q1_I - margins[0]`` and ``C > min(Q1_C, 128) - margins[1]``: the sky brightens towards
+      the horizon (air light) and clouds are brighter than the sky around them, but neither is
+      darker or redder than the seed by more than noise; terrain usually is. (A clipped, saturated
+      seed with ``Q1 = Q3 = 255`` left eq 14's ``A`` empty and every ``W_column`` zero.)
+    * The region above the skyline is sky: the share of sky-like pixels on the sky side enters as
+      ``share ** above`` (``above > 1`` makes a line with terrain above it lose more).
+    * The skyline is the *lowest* boundary of the sky: ``W_column`` is also multiplied by
+      ``(1 - share of sky-coloured pixels on the ground side) ** lowest``; a cloud edge has the rest
+      of the sky below it. On the ground side a sky-like pixel counts only if it is no brighter than
+      the seed's 97.5th percentile plus ``ground_upper`` levels or bluer than neutral by more than
+      ``blue`` chroma levels (None: no bound / no blue test): snow below a skyline is often brighter
+      than the sky and neutral, and is no evidence of sky; the pale sky under a cumulus is blue.
+
+    Returns a new weights dict (``below``, ``above``, ``column``, ``total`` replaced; ``sky_share`` and
+    ``ground_share`` added).
+    """
+    if len(segments) == 0:
+        return weights
+    h, w = gray.shape
+    x1, y1, x2, y2 = segments.T
+    t = np.linspace(0.0, 1.0, _SAMPLES_PER_SEGMENT)
+    xs = x1[:, None] + (x2 - x1)[:, None] * t
+    ys = y1[:, None] + (y2 - y1)[:, None] * t
+    xi = _clip(np.round(xs).astype(np.int64), 0, w - 1)
+    yi = _clip(np.ceil(ys).astype(np.int64), 0, h - 1)
+    gray = np.ascontiguousarray(gray)
+    out = dict(weights)
+    g_lo = seed_stats["q1"] - margins[0]
+    g_hi = 256.0 if ground_upper is None else seed_stats["p97_5"] + ground_upper
+    if chroma is None:
+        chroma, c_lo = gray, -1.0  # no colour test
+    else:
+        chroma = np.ascontiguousarray(chroma)
+        c_stats = _seed_statistics_default(chroma)
+        c_lo = min(c_stats["q1"], 128.0) - margins[1]
+        if chroma_gain > 0.0:
+            offsets = np.arange(2, 2 + band_px, dtype=np.float64)
+            n_band = xi.shape[1] * band_px
+            ranks = np.round(np.array([0.25, 0.5, 0.75]) * (n_band - 1)).astype(np.int64)
+            ranks = _clip(ranks, 0, n_band - 1)
+            q_s = np.array([seed_stats["q1"], seed_stats["median"], seed_stats["q3"]])
+            c_s = np.array([c_stats["q1"], c_stats["median"], c_stats["q3"]])
+            for name, sign in (("below", 1.0), ("above", -1.0)):
+                dg = _band_quartiles(gray, xi, ys, offsets, sign, ranks).astype(np.float64) - q_s
+                dc = _band_quartiles(chroma, xi, ys, offsets, sign, ranks).astype(np.float64) - c_s
+                dist = alpha * np.sqrt((dg * dg).sum(axis=1) + chroma_gain ** 2 * (dc * dc).sum(axis=1))
+                out[name] = _clip(1.0 - dist, 0.0, 1.0) if sign > 0 else _clip(dist, 0.0, 1.0)
+    c_blue = 256.0 if (blue is None or c_lo < 0) else 128.0 + blue  # no colour: no blue test
+    sky, ground = _sky_column_shares(gray, chroma, float(g_lo), float(g_hi), float(c_lo), float(c_blue),
+                                     xi, yi)
+    out["column"] = sky ** above * (1.0 - ground) ** lowest
+    out["sky_share"], out["ground_share"] = sky, ground
+    out["total"] = out["len"] * out["below"] * out["above"] * out["column"] * out["dist"]
+    return out
+
+
 # --------------------------------------------------------------------------------------------------
 # greedy join (thesis 3.1.4, last paragraph)
 
@@ -935,6 +1059,13 @@ def extract_horizon(
     long_gate: float = 0.25,
     line_skip_px: int = 2,
     line_skip_tol: float = 2.0,
+    sky_cues: bool = True,
+    sky_chroma_gain: float = 2.0,
+    sky_margins: tuple[float, float] = (4.0, 4.0),
+    sky_lowest: float = 2.0,
+    sky_above: float = 4.0,
+    sky_ground_upper: float | None = 16.0,
+    sky_blue: float | None = 10.0,
 ) -> HorizonResult:
     """Horizon-line extraction (thesis 3.1.4, eqs 11-16).
 
@@ -985,6 +1116,18 @@ def extract_horizon(
     line_skip_px, line_skip_tol : ground mode: after the refinement, the boundary moves down over up to
         this many rows of a thin line at the boundary that is darker or brighter than both the
         background above and the uniform ground below (:func:`_line_skip`); 0 turns it off.
+    sky_cues : sky mode only (docs/roi.md "Web skyline", :func:`_sky_weights`): colour in eqs 12-13,
+        one-sided sky-like tests in eqs 14-15, and the checks that the region above the line is sky
+        and that the line is the lowest boundary of the sky. False: the plain eqs 12-15 of ground mode.
+    sky_chroma_gain : weight of the blue-red chroma (:func:`chroma_image`) against intensity in the
+        quartile distances of eqs 12-13 (RGB input only; 0: intensity only).
+    sky_margins : (intensity, chroma) levels by which a sky-like pixel may be darker / redder than the
+        seed's first quartile (noise, JPEG).
+    sky_above, sky_lowest : ``W_column = sky_share ** sky_above * (1 - ground_share) ** sky_lowest``.
+    sky_ground_upper, sky_blue : on the ground side a sky-like pixel counts as sky only when it is no
+        brighter than the seed's 97.5th percentile plus ``sky_ground_upper`` levels, or bluer than
+        neutral by more than ``sky_blue`` chroma levels (snow brighter than the sky is no sky; the
+        pale sky below a cloud is blue); None: no bound / no blue test.
 
     Returns
     -------
@@ -992,11 +1135,14 @@ def extract_horizon(
 
     Raises
     ------
-    ValueError : empty image, wrong dtype or shape, unknown mode.
+    ValueError : empty image, wrong dtype or shape, unknown mode, negative sky-cue gains or exponents.
     """
     image = check_image(image, caller="extract_horizon")
     if mode not in MODES:
         raise ValueError(f"extract_horizon: mode must be one of {MODES}, got {mode!r}")
+    if min(sky_chroma_gain, sky_lowest, sky_above) < 0.0:
+        raise ValueError("extract_horizon: sky_chroma_gain, sky_lowest and sky_above must be >= 0, got "
+                         f"{sky_chroma_gain}, {sky_lowest}, {sky_above}")
     h_full, w_full = image.shape[:2]
     gray_full = to_gray(image)
     if work_width_px is None:
@@ -1011,8 +1157,23 @@ def extract_horizon(
     if enhance and min(h, w) >= 8:
         gray = clahe(gray, clip_limit=2.0, tiles=(4, 4))
     sky = mode == "sky"
+    chroma = None
     if sky:
         gray = np.ascontiguousarray(gray[::-1])
+        if sky_cues:
+            # Colour is a smooth cue: on a large photo, a nearest-neighbour copy of 1 / k the size
+            # (k <= 1 / (4 scale)) before the area resize is enough and costs a fraction of the
+            # full-resolution pass (a strided NumPy copy costs more than the whole colour pass).
+            step = max(1, int(1.0 / (4.0 * scale)))
+            small = image
+            if step > 1 and image.ndim == 3:
+                small = cv2.resize(image, (max(w, w_full // step), max(h, h_full // step)),
+                                   interpolation=cv2.INTER_NEAREST)
+            chroma = chroma_image(small)
+            if chroma is not None:
+                if chroma.shape != (h, w):
+                    chroma = cv2.resize(chroma, (w, h), interpolation=cv2.INTER_AREA)
+                chroma = np.ascontiguousarray(chroma[::-1])
 
     # Predicted horizon for W_dist (eq 16) and as the fallback, in work coordinates (flipped in sky mode).
     predicted_full = None
@@ -1062,6 +1223,11 @@ def extract_horizon(
         band_px=max(2, int(round(band_frac * h))), alpha=alpha,
         dist_tail=dist_tail, sigma_tail_px=sigma_tail_frac * h,
     )
+    if sky and sky_cues:
+        weights = _sky_weights(gray, chroma, segments, weights, seed_stats=stats,
+                               band_px=max(2, round(band_frac * h)), alpha=alpha,
+                               chroma_gain=sky_chroma_gain, margins=sky_margins, lowest=sky_lowest,
+                               above=sky_above, ground_upper=sky_ground_upper, blue=sky_blue)
     total = weights["total"]
     first_best = int(np.argmax(total[:n_first])) if n_first else -1
     if n_first < len(total) and (first_best < 0 or weights["dist"][first_best] < long_gate):
