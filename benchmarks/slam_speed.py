@@ -194,6 +194,8 @@ def main() -> None:
         "archive_streamed_mib": streamed["bytes"] / 2**20,
         "archive_bytes_per_landmark": 8 * (1 + 3 + 9 + 1),
         "filter_state_mib": sum(v.nbytes for v in vars(pf).values() if isinstance(v, np.ndarray)) / 2**20,
+        # fixed-size per-frame scratch arrays (association, Jacobians): allocated once, reused every frame
+        "filter_scratch_mib": sum(v.nbytes for v in pf._buffers.values()) / 2**20,
         "wall_s": wall,
     }
     print(json.dumps(report, indent=2))

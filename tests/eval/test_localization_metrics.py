@@ -275,24 +275,39 @@ def test_gps_information_bound_of_known_fix_errors() -> None:
 
 
 def test_gps_information_bound_heading_is_the_rotation_of_the_fixes() -> None:
-    """Fixes = the true path turned by 3 deg about a point and shifted: the oracle's heading error is
-    3 deg from the second fix on; a pure shift gives no heading error."""
+    """The heading reference is the rotation of the rigid fit of the true path to the fixes seen so far:
+    equal to a brute-force Kabsch fit per prefix on noisy fixes, 3 deg for fixes turned by 3 deg, 0 for a
+    pure shift, and undefined (left out) while the rover is parked."""
     from arcticnav.types import Frame, GpsFix
 
-    truth = line(41)
-    truth.position_m[20:, 1] = 0.5 * np.arange(21)  # an L-shaped path: the heading is fixed by both legs
-    a = np.radians(3.0)
-    rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    truth = line(61)
+    truth.position_m[:10] = truth.position_m[10]  # parked for the first 10 s
+    truth.position_m[40:, 0] = truth.position_m[40, 0]
+    truth.position_m[40:, 1] = 0.5 * np.arange(21)  # an L-shaped drive: both legs fix the heading
 
     def frames_with(positions):
         return [Frame(k, float(t), np.zeros((1, 1, 3), np.uint8), None, None,
                       [GpsFix(float(t), 0.0, 0.0, 0.0, positions[k], np.eye(3), 1.0, 1.6)], [], [])
                 for k, t in enumerate(truth.t_s)]
 
-    turned = (truth.position_m - [4.0, 1.0, 0.0]) @ rot.T + [7.0, -2.0, 0.5]
-    b = gps_information_bound(truth, frames_with(turned))
+    def kabsch_deg(a, b):
+        h = (a - a.mean(0)).T @ (b - b.mean(0))
+        return abs(np.degrees(np.arctan2(h[0, 1] - h[1, 0], h[0, 0] + h[1, 1])))
+
+    noisy = truth.position_m + np.random.default_rng(5).normal(0.0, 2.0, truth.position_m.shape)
+    b = gps_information_bound(truth, frames_with(noisy))
+    p, f = truth.position_m[:, :2], noisy[:, :2]
+    spread = np.array([np.sqrt(np.mean(np.sum((p[: k + 1] - p[: k + 1].mean(0)) ** 2, axis=1))) for k in range(61)])
+    brute = [kabsch_deg(p[: k + 1], f[: k + 1]) for k in range(61) if spread[k] >= 1.0]
+    assert len(brute) < 61 - 10  # the parked start is left out
+    assert b["causal_yaw_median_deg"] == pytest.approx(np.median(brute), abs=1e-9)
+    assert b["smoothed_yaw_deg"] == pytest.approx(kabsch_deg(p, f), abs=1e-9)
+
+    a = np.radians(3.0)
+    rot = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    b = gps_information_bound(truth, frames_with((truth.position_m - [4.0, 1.0, 0.0]) @ rot.T + [7.0, -2.0, 0.5]))
     assert b["smoothed_yaw_deg"] == pytest.approx(3.0, abs=1e-9)
-    assert b["causal_yaw_median_deg"] == pytest.approx(3.0, abs=1e-6)
+    assert b["causal_yaw_median_deg"] == pytest.approx(3.0, abs=1e-6)  # not pulled down by the parked start
     b = gps_information_bound(truth, frames_with(truth.position_m + [7.0, -2.0, 0.5]))
     assert b["smoothed_yaw_deg"] == pytest.approx(0.0, abs=1e-9)
     assert b["causal_yaw_median_deg"] == pytest.approx(0.0, abs=1e-6)

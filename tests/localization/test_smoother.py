@@ -105,6 +105,22 @@ def test_smoother_beats_the_causal_filter_on_average():
     assert np.median(yaw_err) < 1.0  # the heading offset of the odometric frame is found
 
 
+def test_the_filtered_estimate_is_causal():
+    """Dropping every fix after a time leaves the filtered poses before it unchanged (the relinearised
+    passes see the future; the causal output must not), while the smoothed ones move."""
+    t, xy, yaw = switchback()
+    rng = np.random.default_rng(3)
+    odo = odometric_from(t, xy, yaw, yaw0_rad=np.radians(3.0), shift=(4.0, -3.0), scale=1.03, yaw_scale=0.98)
+    fixes = white_fixes(t, xy, rng)
+    cut = t[len(t) // 3]
+    for cfg in (config(), config(calibrate_odometry=False)):
+        full = fuse_gps(odo, fixes, cfg, iterations=3)
+        early = fuse_gps(odo, [f for f in fixes if f.t_s <= cut], cfg, iterations=3)
+        before = t <= cut
+        np.testing.assert_allclose(early.filtered.position_m[before], full.filtered.position_m[before], atol=1e-9)
+        assert np.max(np.abs(early.smoothed.position_m[before] - full.smoothed.position_m[before])) > 0.05
+
+
 def test_calibration_recovers_distance_and_yaw_rate_scale_errors():
     t, xy, yaw = switchback(n_legs=6)
     rng = np.random.default_rng(1)

@@ -53,6 +53,26 @@ def test_pure_rotation_of_the_far_field_is_recovered(yaw_deg):
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 0.1
 
 
+def test_a_minority_moving_on_its_own_is_rejected_by_ransac():
+    """A quarter of the far field (a drifting cloud bank) moves 8 px on its own: RANSAC keeps the
+    rotation of the rest, and the outliers are not among the inliers."""
+    rng = np.random.default_rng(1)
+    earlier = far_scene(rng)
+    yaw_deg = 1.5
+    r = camera_rotation_of_body_yaw(np.radians(yaw_deg))
+    h = CAMERA.matrix @ r @ np.linalg.inv(CAMERA.matrix)
+    later = cv2.warpPerspective(earlier, h, (640, 480), flags=cv2.INTER_LINEAR, borderValue=215)
+    later[:160, 8:168] = earlier[:160, :160]  # the left quarter drifts right by 8 px, whatever the turn
+    cfg = CompassConfig()
+    rows = far_field_rows(CAMERA, MOUNT, cfg.margin_px)
+    result = relative_rotation(prepare(earlier, cfg), prepare(later, cfg), CAMERA, rows, cfg,
+                               rng=np.random.default_rng(0))
+    assert result.ok
+    assert np.degrees(body_yaw_change(result.rotation, MOUNT)) == pytest.approx(yaw_deg, abs=0.05)
+    plain = relative_rotation(prepare(earlier, cfg), prepare(earlier, cfg), CAMERA, rows, cfg)
+    assert result.inliers < 0.9 * plain.inliers  # the drifting quarter's corners were thrown out
+
+
 def test_a_blank_far_field_gives_no_measurement():
     """White-out: nothing to track above the horizon, the caller must fall back to odometry."""
     blank = np.full((480, 640), 230, np.uint8)

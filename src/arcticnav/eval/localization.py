@@ -17,7 +17,8 @@ compares them with the simulator's ``/truth/pose``:
   records ``_gps_information_bound``: the error of an oracle that knows the true path up to a constant
   offset and estimates it from the same fixes (causal and whole-log), the floor that no estimator
   whose frame only the GPS fixes can beat on that draw, and the heading error of that oracle when it
-  also fits the heading (the floor of the yaw error without a heading sensor).
+  also fits the heading (a least-squares reference for the yaw error without a heading sensor, white
+  GPS).
 * metrics (pure functions, no alignment since GPS fixes the frame): APE mean/median/RMSE/max (3D and
   horizontal), RPE over 10 m of travelled distance, roll/pitch/yaw errors, the horizontal 95 %
   confidence radius from ``position_cov_m2`` (chi-square 2 dof, 5.991) and the fraction of frames whose
@@ -461,16 +462,22 @@ def gps_information_bound(truth: Trajectory, frames: list[Frame]) -> dict[str, f
     }
 
 
-def _heading_bound(truth_xy: FloatArray, fix_xy: FloatArray, seen: IntArray) -> dict[str, float]:
+def _heading_bound(truth_xy: FloatArray, fix_xy: FloatArray, seen: IntArray, *,
+                   min_spread_m: float = 1.0) -> dict[str, float]:
     """Heading error of the oracle of :func:`gps_information_bound` when it also fits the heading: the
     rotation of the 2-D rigid (Kabsch) fit of the true path at the fix times to the fixes seen so far
-    (causal, median over frames after the second fix) or to all of them (whole log). Its yaw error is
-    that rotation: the truth is in the world frame already."""
-    n = np.arange(1, len(fix_xy) + 1, dtype=np.float64)[:, None, None]
-    sum_a, sum_b = np.cumsum(truth_xy, axis=0)[:, :, None], np.cumsum(fix_xy, axis=0)[:, None, :]
-    cross = np.cumsum(truth_xy[:, :, None] * fix_xy[:, None, :], axis=0) - sum_a * sum_b / n
+    (causal, median over the frames where it is defined) or to all of them (whole log). Its yaw error is
+    that rotation: the truth is in the world frame already. Undefined (NaN, left out of the median)
+    while the true path's RMS distance from its centroid is under ``min_spread_m``: a parked rover's
+    fixes hold no heading."""
+    n = np.arange(1, len(fix_xy) + 1, dtype=np.float64)
+    sum_a, sum_b = np.cumsum(truth_xy, axis=0), np.cumsum(fix_xy, axis=0)
+    cross = np.cumsum(truth_xy[:, :, None] * fix_xy[:, None, :], axis=0) - sum_a[:, :, None] * sum_b[:, None, :] / n[:, None, None]
+    spread_m2 = (np.cumsum(np.sum(truth_xy**2, axis=1)) - np.sum(sum_a**2, axis=1) / n) / n
     theta = np.abs(np.arctan2(cross[:, 0, 1] - cross[:, 1, 0], cross[:, 0, 0] + cross[:, 1, 1]))
-    causal = theta[seen[seen >= 1]]  # one fix fixes no heading
+    theta[spread_m2 < min_spread_m**2] = np.nan
+    causal = theta[seen[seen >= 0]]
+    causal = causal[np.isfinite(causal)]
     return {
         "causal_yaw_median_deg": float(np.degrees(np.median(causal))) if causal.size else float("nan"),
         "smoothed_yaw_deg": float(np.degrees(theta[-1])),

@@ -53,7 +53,8 @@ _VERTICAL_DOP_RATIO = 1.6
 class GpsFusion:
     """Output of :func:`fuse_gps`.
 
-    ``filtered``: causal estimate (each pose from the fixes up to its time); ``smoothed``: every fix
+    ``filtered``: causal estimate (each pose from the fixes up to its time: the first pass's extended
+    filter, linearised about the odometry, never about a smoothed estimate); ``smoothed``: every fix
     informs every pose. Both in world ENU, with the fusion's covariance plus the odometric spread.
     ``log_likelihood``: sum of the log densities of the causal GPS innovations (the evidence for the
     drift parameters); ``fixes``: number of fixes used; ``scale_error``, ``yaw_scale_error``: the
@@ -131,15 +132,18 @@ def fuse_gps(
     layout = _Layout(config.calibrate_odometry, config.gps_error_model == "markov")
     yaw = np.unwrap(np.array([quat_to_euler(q)[2] for q in odometric.orientation_wxyz]))
     lin: FloatArray | None = None
+    causal: tuple[FloatArray, FloatArray, float] | None = None
     for _ in range(iterations):
         passes = _forward(t, v, np.diff(yaw), yaw_drift, per_frame, config, layout, lin, initial_yaw_sigma_rad)
         means, covs, pred_means, pred_covs, jacobians, log_lik = passes
+        if causal is None:  # later passes linearise about the smoothed estimate: they have seen the future
+            causal = (means, covs, float(log_lik))
         smooth_m, smooth_p = _rts(means, covs, pred_means, pred_covs, jacobians)
         lin = smooth_m
     return GpsFusion(
-        filtered=_trajectory(odometric, means, covs),
+        filtered=_trajectory(odometric, causal[0], causal[1]),
         smoothed=_trajectory(odometric, smooth_m, smooth_p),
-        log_likelihood=float(log_lik),
+        log_likelihood=causal[2],
         fixes=sum(len(f) for f in per_frame),
         scale_error=float(smooth_m[-1, layout.scale]) if layout.calibrate else 0.0,
         yaw_scale_error=float(smooth_m[-1, layout.yaw_scale]) if layout.calibrate else 0.0,

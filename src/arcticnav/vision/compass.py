@@ -98,7 +98,8 @@ def relative_rotation(
     s = config.scale
 
     def bearings(points: NDArray) -> FloatArray:
-        uv = points.reshape(-1, 2).astype(np.float64) / s  # back to full-resolution pixels
+        # back to full-resolution pixels (pixel centres: INTER_AREA maps u to (u + 0.5) / s - 0.5)
+        uv = (points.reshape(-1, 2).astype(np.float64) + 0.5) / s - 0.5
         rays = np.column_stack([uv, np.ones(len(uv))]) @ k_inv.T
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
