@@ -172,8 +172,9 @@ def test_sky_cues_keep_grey_and_tiny_inputs_valid():
     assert white.mask.any() and white.rows.shape == (60,)
 
 
-def test_negative_sky_exponents_are_rejected():
+def test_bad_sky_options_are_rejected():
     image, _ = _scene(0)
-    for kw in ({"sky_above": -1.0}, {"sky_lowest": -0.5}, {"sky_chroma_gain": -2.0}):
+    for kw in ({"sky_above": -1.0}, {"sky_lowest": -0.5}, {"sky_chroma_gain": -2.0}, {"sky_margins": (4.0,)},
+               {"sky_margins": (4.0, -1.0)}, {"sky_ground_upper": -3.0}, {"sky_blue": -1.0}):
         with pytest.raises(ValueError, match="sky_"):
             extract_horizon(image, mode="sky", **kw)

@@ -755,8 +755,9 @@ def _sky_weights(gray: NDArray[np.uint8], chroma: NDArray[np.uint8] | None, segm
     out = dict(weights)
     g_lo = seed_stats["q1"] - margins[0]
     g_hi = 256.0 if ground_upper is None else seed_stats["p97_5"] + ground_upper
+    has_colour = chroma is not None
     if chroma is None:
-        chroma, c_lo = gray, -1.0  # no colour test
+        chroma, c_lo = gray, -1.0  # no colour test: every pixel passes C > -1
     else:
         chroma = np.ascontiguousarray(chroma)
         c_stats = _seed_statistics_default(chroma)
@@ -773,7 +774,7 @@ def _sky_weights(gray: NDArray[np.uint8], chroma: NDArray[np.uint8] | None, segm
                 dc = _band_quartiles(chroma, xi, ys, offsets, sign, ranks).astype(np.float64) - c_s
                 dist = alpha * np.sqrt((dg * dg).sum(axis=1) + chroma_gain ** 2 * (dc * dc).sum(axis=1))
                 out[name] = _clip(1.0 - dist, 0.0, 1.0) if sign > 0 else _clip(dist, 0.0, 1.0)
-    c_blue = 256.0 if (blue is None or c_lo < 0) else 128.0 + blue  # no colour: no blue test
+    c_blue = 128.0 + blue if (blue is not None and has_colour) else 256.0  # 256: no pixel is that blue
     sky, ground = _sky_column_shares(gray, chroma, float(g_lo), float(g_hi), float(c_lo), float(c_blue),
                                      xi, yi)
     out["column"] = sky ** above * (1.0 - ground) ** lowest
@@ -1143,6 +1144,11 @@ def extract_horizon(
     if min(sky_chroma_gain, sky_lowest, sky_above) < 0.0:
         raise ValueError("extract_horizon: sky_chroma_gain, sky_lowest and sky_above must be >= 0, got "
                          f"{sky_chroma_gain}, {sky_lowest}, {sky_above}")
+    if len(sky_margins) != 2 or min(sky_margins) < 0.0:
+        raise ValueError(f"extract_horizon: sky_margins must be two levels >= 0, got {sky_margins}")
+    if (sky_ground_upper is not None and sky_ground_upper < 0.0) or (sky_blue is not None and sky_blue < 0.0):
+        raise ValueError("extract_horizon: sky_ground_upper and sky_blue must be >= 0 or None, got "
+                         f"{sky_ground_upper}, {sky_blue}")
     h_full, w_full = image.shape[:2]
     gray_full = to_gray(image)
     if work_width_px is None:
