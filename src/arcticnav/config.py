@@ -244,9 +244,67 @@ class CompassConfig(_Model):
     ransac_iterations: int = Field(60, ge=1, description="two-point RANSAC samples")
     min_inliers: int = Field(12, ge=2, description="fewer inliers: no measurement (odometry yaw is used)")
     sigma_rad: float = Field(0.0005, gt=0, description="yaw-change noise of one compass measurement [rad]")
+    odometry_gate_rad: float = Field(
+        0.05, ge=0, description="a compass yaw change further than this (+ odometry_gate_frac of the turn) "
+        "from the odometry's is rejected: a guard against gross failures only, the odometry's own yaw "
+        "change errs by 0.4-0.5 deg per frame (median) and up to 2.3 deg in turns [rad per frame]",
+    )
+    odometry_gate_frac: float = Field(0.2, ge=0, description="part of the gate proportional to the odometry's turn")
     yaw_drift_rad_per_sqrt_m: float = Field(
         0.002, ge=0, description="heading drift of the odometric frame while the compass works (replaces "
         "drift_yaw_sigma_rad_per_sqrt_m in the shared drift filter and the smoother) [rad/sqrt(m)]",
+    )
+
+
+class TrackerConfig(_Model):
+    """Feature tracking front end: ground corners followed by pyramidal Lucas-Kanade (vision/tracks.py).
+
+    A corner keeps its track id while it is tracked, so the SLAM filter can associate it with its
+    landmark by id (``LocalizationConfig.association = "track"``) instead of re-detecting and matching
+    descriptors in every frame.
+    """
+
+    max_tracks: int = Field(300, ge=1, description="tracks kept at most; new corners fill up to this")
+    quality: float = Field(0.01, gt=0, lt=1, description="goodFeaturesToTrack quality level")
+    min_distance_px: float = Field(8.0, gt=0, description="new corners at least this far from any track [px]")
+    block_size_px: int = Field(3, ge=3, description="goodFeaturesToTrack block size [px]")
+    detect_clahe: bool = Field(
+        True, description="find new corners in the CLAHE-enhanced grey image: the quality level is relative to "
+        "the strongest corner, so one strong corner in the plain image (a rock) would hide the snow grain",
+    )
+    track_clahe: bool = Field(
+        False, description="track in the CLAHE-enhanced grey image (else the plain grey): CLAHE's tiles stay "
+        "in the image while the ground moves, which breaks the flow's brightness constancy",
+    )
+    clahe_clip_limit: float = Field(2.0, gt=0, description="CLAHE clip limit (OpenCV units)")
+    clahe_tiles: int = Field(8, ge=1, description="CLAHE tiles per image side")
+    window_px: int = Field(21, ge=5, description="Lucas-Kanade window side [px]")
+    pyramid_levels: int = Field(2, ge=0, description="Lucas-Kanade pyramid levels above the full image")
+    min_eig_threshold: float = Field(
+        1e-5, gt=0, description="Lucas-Kanade drops a point whose window's gradient matrix has a smaller "
+        "minimum eigenvalue (per pixel, OpenCV units: intensities / 255 squared)",
+    )
+    fb_threshold_px: float = Field(
+        1.0, gt=0, description="forward-backward check: drop a track that does not return within this [px]"
+    )
+    horizon_margin_px: float = Field(
+        10.0, description="corners only below the camera mount's flat-ground horizon row + this [px]"
+    )
+    min_corner_range_m: float | None = Field(
+        3.0, gt=0, description="new corners only where the flat ground lies at least this far ahead (nearer "
+        "ground leaves the image within a few frames); None: down to the bottom [m]",
+    )
+    border_px: int = Field(8, ge=0, description="drop tracks and skip corners this close to the border [px]")
+    flow_prior: bool = Field(
+        True, description="with a body motion: warp the previous image by the flat-ground homography of "
+        "that motion and track from the warped image, starting at each point's predicted position; else "
+        "plain pyramidal Lucas-Kanade from the old positions",
+    )
+    base_above_ground_m: float = Field(
+        0.16, ge=0, description="height of base_link above the ground for the flow prior [m]"
+    )
+    prior_max_range_m: float = Field(
+        60.0, gt=0, description="flow prior: ground rays farther than this are treated as at infinity [m]"
     )
 
 
@@ -376,6 +434,12 @@ class LocalizationConfig(_Model):
     )
     features: FeatureConfig = FeatureConfig(max_features=300)
     compass: CompassConfig = CompassConfig()
+    association: Literal["descriptor", "track"] = Field(
+        "track", description="descriptor: detect features in every frame and associate by the gate then "
+        "the descriptor distance (thesis 4.3.6); track: follow corners with the feature tracker and "
+        "associate a feature with the landmark of its track id (still gated, eq 47)",
+    )
+    tracker: TrackerConfig = TrackerConfig()
 
 
 class MappingConfig(_Model):

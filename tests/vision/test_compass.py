@@ -91,3 +91,17 @@ def test_bad_input_is_rejected():
     b = prepare(np.zeros((240, 320), np.uint8), cfg)
     with pytest.raises(ValueError, match="differ"):
         relative_rotation(a, b, CAMERA, 142, cfg)
+
+
+def test_the_odometry_gate_rejects_gross_disagreement_and_a_parked_rover():
+    from arcticnav.vision.compass import agrees_with_odometry
+
+    cfg = CompassConfig()
+    assert agrees_with_odometry(0.012, 0.010, moving=True, config=cfg)
+    assert not agrees_with_odometry(0.012, 0.0, moving=False, config=cfg)  # parked: clouds do not turn it
+    big = 0.5  # a 29 deg turn: slip makes the odometry's turn tens of per cent off, still agreeing
+    assert agrees_with_odometry(big, big * 1.2, moving=True, config=cfg)
+    assert not agrees_with_odometry(-big, big, moving=True, config=cfg)  # the wrong sign of a turn
+    gate = cfg.odometry_gate_rad
+    assert agrees_with_odometry(gate * 0.99, 0.0, moving=True, config=cfg)
+    assert not agrees_with_odometry(gate * 1.01, 0.0, moving=True, config=cfg)

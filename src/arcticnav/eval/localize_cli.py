@@ -123,6 +123,7 @@ def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | Non
         "gps_sigma_rated_m": config.gps_sigma_rated_m,
         "filter_ms_per_frame_median": float(np.median(ms)) if ms.size else None,
         "compass_frames_fraction": float(np.mean(result.diagnostics["compass"])) if len(result.trajectory) else 0.0,
+        "compass_rejected_frames": int(result.diagnostics.get("compass_rejected", 0)),
         "initial_yaw_deg": float(np.degrees(result.diagnostics.get("initial_yaw_rad", float("nan")))),
         "odometry_scale_error_frac": smoothed.scale_error,
         "odometry_yaw_scale_error_frac": smoothed.yaw_scale_error,

@@ -10,6 +10,10 @@ particles (a slot remembers the descriptor of the feature that created it), and 
 ``k`` nearest features in descriptor space; the gate is then evaluated per particle on those ``k``
 only. With ``k`` of a few this equals the thesis's gate-then-descriptor rule unless more than ``k``
 features resemble a landmark better than the right one does.
+
+With a feature tracker (:mod:`arcticnav.vision.tracks`) the descriptor step is replaced by the track
+id: a landmark's only candidate is the feature of the track that created it (:func:`track_candidates`),
+and the same gate and eq 47 decide whether it is associated in each particle.
 """
 
 from __future__ import annotations
@@ -331,3 +335,50 @@ def resolve_conflicts(feature, d2, distances, n_features):  # pragma: no cover -
             else:
                 feature[n, s] = -1
                 d2[n, s] = np.nan
+
+
+# --------------------------------------------------------------------------------------------------
+# Association by track id (beyond the thesis: a feature tracker keeps a corner's identity)
+# --------------------------------------------------------------------------------------------------
+
+
+def track_candidates(
+    slot_track_ids: NDArray[np.int64], slot_alive: NDArray[np.bool_], feature_track_ids: NDArray[np.int64]
+) -> IntArray:
+    """The one candidate feature of every landmark slot when features carry track ids.
+
+    A slot created from the feature of track ``t`` has, in a later frame, the feature of track ``t`` as
+    its only candidate (still subject to the per-particle gate and eq 47); a slot whose track has ended
+    has none.
+
+    Parameters
+    ----------
+    slot_track_ids : (S,) track id of the feature that created each slot (-1: none)
+    slot_alive : (S,) bool
+    feature_track_ids : (J,) the frame's feature track ids, distinct
+
+    Returns
+    -------
+    (S, 1) intp feature indices, -1 where the slot is dead or its track is not in this frame, in the
+    layout of :func:`nearest_candidates` (so :func:`predict_and_gate` takes it as is).
+
+    Raises
+    ------
+    ValueError : shapes that disagree, or repeated feature track ids.
+    """
+    slot_ids = np.asarray(slot_track_ids, dtype=np.int64).reshape(-1)
+    alive = np.asarray(slot_alive, dtype=bool).reshape(-1)
+    feat_ids = np.asarray(feature_track_ids, dtype=np.int64).reshape(-1)
+    if slot_ids.shape != alive.shape:
+        raise ValueError(f"track_candidates: {slot_ids.shape[0]} slot ids but {alive.shape[0]} alive flags")
+    out = np.full((slot_ids.shape[0], 1), -1, dtype=np.intp)
+    if feat_ids.size == 0 or slot_ids.size == 0:
+        return out
+    order = np.argsort(feat_ids, kind="stable")
+    sorted_ids = feat_ids[order]
+    if np.any(sorted_ids[1:] == sorted_ids[:-1]):
+        raise ValueError("track_candidates: feature track ids must be distinct")
+    pos = np.clip(np.searchsorted(sorted_ids, slot_ids), 0, sorted_ids.size - 1)
+    found = alive & (slot_ids >= 0) & (sorted_ids[pos] == slot_ids)
+    out[found, 0] = order[pos[found]]
+    return out

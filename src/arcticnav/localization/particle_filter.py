@@ -9,9 +9,13 @@ One camera frame runs the steps of Algorithm 1:
    given the gravity direction and the particle weighted by its predictive likelihood (or, with
    ``accelerometer_proposal=False``, only weighted);
 3. predict every active landmark's pixel and innovation covariance, associate features by the 3-sigma
-   gate then the descriptor distance (4.3.6), update the associated landmark EKFs and weight by eq 47,
-   ``p_missing`` for landmarks in view but unobserved and ``p_new`` for unassociated features;
-4. create landmarks from unassociated features on the local ground plane (eqs 42-46);
+   gate then the descriptor distance (4.3.6) -- or, with ``association="track"`` (the default), by the
+   gate and the track id of a feature tracker (:mod:`arcticnav.vision.tracks`: the feature of the track
+   that created a landmark is its one candidate, and a landmark ends with its track) -- update the
+   associated landmark EKFs and weight by eq 47, ``p_missing`` for landmarks in view but unobserved and
+   ``p_new`` for unassociated features;
+4. create landmarks from unassociated features (with tracks: of tracks without a landmark) on the local
+   ground plane (eqs 42-46);
 5. GPS: weight every particle by each fix (eqs 48-50, ``gps_fusion="weight"``), or (default,
    ``"eskf"``) correct the drift shared by all particles with a small error-state Kalman filter
    (:class:`arcticnav.localization.gps.GpsOffsetFilter`) and move the particles with their maps;
@@ -51,6 +55,7 @@ from arcticnav.localization.association import (
     nearest_candidates,
     predict_and_gate,
     resolve_conflicts,
+    track_candidates,
 )
 from arcticnav.localization.gps import GpsOffsetFilter, gps_log_likelihood, usable
 from arcticnav.localization.landmarks import behind_camera_active, initialize, to_euclidean
@@ -76,6 +81,7 @@ from arcticnav.types import (
 )
 from arcticnav.vision import compass
 from arcticnav.vision.features import Features, detect_features
+from arcticnav.vision.tracks import FeatureTracker, Tracks
 
 FloatArray = NDArray[np.float64]
 
@@ -194,7 +200,7 @@ class SlamResult:
     ``initial_yaw_sigma_rad``, ``init_frames``, ``bad_frames``). ``odometric``: the same weighted mean
     in the odometric frame, i.e. before the shared GPS corrections of ``gps_fusion="eskf"`` (what vision
     and odometry alone estimate, drifting), with the particle spread as its covariance; the input of
-    :func:`arcticnav.localization.smoother.smooth_gps`.
+    :func:`arcticnav.localization.smoother.fuse_gps`.
     """
 
     trajectory: Trajectory
@@ -276,6 +282,7 @@ class ParticleFilter:
         # landmark slots (shared) and per-particle landmark EKFs
         self.slot_alive = np.zeros(s, dtype=bool)
         self.slot_ids = np.full(s, -1, dtype=np.int64)
+        self.slot_track_ids = np.full(s, -1, dtype=np.int64)  # association="track": the creating track
         self.slot_last_seen = np.zeros(s, dtype=np.int64)  # frame count when last associated (any particle)
         self._frame_count = 0
         self.slot_descriptors: NDArray | None = None
@@ -319,11 +326,17 @@ class ParticleFilter:
 
     # ---- one frame --------------------------------------------------------------------------------
 
-    def step(self, frame: Frame, features: Features | None, compass_yaw_rad: float | None = None) -> PoseEstimate:
+    def step(
+        self, frame: Frame, features: Features | None, compass_yaw_rad: float | None = None,
+        track_ids: NDArray[np.int64] | None = None,
+    ) -> PoseEstimate:
         """Run Algorithm 1 for one camera frame (its image is not read; ``features`` are its features).
 
         ``compass_yaw_rad``: the body yaw change since the previous frame measured by the visual compass
         (:mod:`arcticnav.vision.compass`); it replaces the odometry's yaw change in the motion model.
+        ``track_ids``: (J,) distinct track ids of the features (a :class:`arcticnav.vision.tracks.Tracks`);
+        with them a feature is associated with the landmark of its track (gated, eq 47) instead of by
+        descriptor (``config.association = "track"`` in :func:`localize`).
         """
         cfg = self.config
         # 1. motion model (eqs 35-38)
@@ -334,9 +347,14 @@ class ParticleFilter:
         # 3-4. landmark prediction, association, EKF update, weights (eq 47), new landmarks (eqs 42-46)
         associated = np.zeros(cfg.particles)
         n_features = 0
+        if track_ids is not None:
+            track_ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+            if features is None or track_ids.shape[0] != len(features):
+                raise ValueError("step: track_ids must give one id per feature")
+            self._end_lost_tracks(track_ids)
         if features is not None and len(features) > 0 and np.all(np.isfinite(features.points_px)):
             n_features = len(features)
-            associated = self._observe(features)
+            associated = self._observe(features, track_ids)
         # 5. GPS weighting (eqs 48-50), or the shared error-state filter
         if self.gps_filter is None:
             for fix in frame.gps:
@@ -426,7 +444,7 @@ class ParticleFilter:
 
         The corrections are rigid motions of all particles with their maps, which no camera measurement
         sees, so this trajectory is what vision and odometry alone estimate, in the filter's start frame;
-        :func:`arcticnav.localization.smoother.smooth_gps` fuses it with the fixes afterwards.
+        :func:`arcticnav.localization.smoother.fuse_gps` fuses it with the fixes afterwards.
         """
         c, s = np.cos(-self._frame_yaw_rad), np.sin(-self._frame_yaw_rad)
         rel = np.asarray(position_m, dtype=np.float64) - self._frame_shift_m
@@ -489,25 +507,41 @@ class ParticleFilter:
         self._move_rigidly(shift, dyaw, mean)
         self._track_frame(shift, dyaw, mean)
 
-    def _observe(self, features: Features) -> FloatArray:
+    def _end_lost_tracks(self, track_ids: NDArray[np.int64]) -> None:
+        """Retire (archive) the slots whose track is not among this frame's: a lost track never returns."""
+        alive = np.flatnonzero(self.slot_alive)
+        if alive.size == 0:
+            return
+        lost = alive[~np.isin(self.slot_track_ids[alive], track_ids)]
+        if lost.size:
+            self._archive_slots(lost, self.lm_active[:, lost])
+            self.slot_alive[lost] = False
+            self.lm_active[:, lost] = False
+
+    def _observe(self, features: Features, track_ids: NDArray[np.int64] | None = None) -> FloatArray:
         cfg = self.config
         n, s_count = cfg.particles, cfg.max_landmarks
         j_count = len(features)
-        if self._norm is None:
-            self._norm = features.norm
-            self.slot_descriptors = np.zeros((s_count, features.descriptors.shape[1]), dtype=features.descriptors.dtype)
-        elif features.norm != self._norm or features.descriptors.shape[1] != self.slot_descriptors.shape[1]:
-            raise ValueError("feature descriptors changed kind during the run")
+        if track_ids is None:  # (association by track id does not use descriptors)
+            if self._norm is None:
+                self._norm = features.norm
+                self.slot_descriptors = np.zeros((s_count, features.descriptors.shape[1]),
+                                                 dtype=features.descriptors.dtype)
+            elif features.norm != self._norm or features.descriptors.shape[1] != self.slot_descriptors.shape[1]:
+                raise ValueError("feature descriptors changed kind during the run")
         cam, r_wc, r_wb = self._camera_poses()
         unassociated = np.ones((n, j_count), dtype=bool)
         associated_count = np.zeros(n)
         log_lik = np.zeros(n)
         if self.slot_alive.any():
             # predicted measurements and the gate (eqs 40-41, 4.3.6), fused in one compiled pass
-            max_d = cfg.max_descriptor_distance or DEFAULT_MAX_DISTANCE[self._norm]
-            dist = descriptor_distances(self.slot_descriptors, features.descriptors, self._norm)
-            cand, _ = nearest_candidates(dist, cfg.gate_candidates, max_distance=max_d)
-            cand[~self.slot_alive] = -1
+            if track_ids is None:
+                max_d = cfg.max_descriptor_distance or DEFAULT_MAX_DISTANCE[self._norm]
+                dist = descriptor_distances(self.slot_descriptors, features.descriptors, self._norm)
+                cand, _ = nearest_candidates(dist, cfg.gate_candidates, max_distance=max_d)
+                cand[~self.slot_alive] = -1
+            else:  # the one candidate of a slot is its track's feature: no two slots share one
+                cand = track_candidates(self.slot_track_ids, self.slot_alive, track_ids)
             b = self._buffers
             predict_and_gate(
                 self.lm, self.lm_cov, self.lm_origin, self.lm_active, cam, r_wc, self._intrinsics, self._size,
@@ -516,7 +550,8 @@ class ParticleFilter:
             )
             feature_of_slot, d2, visible = b["feature"], b["d2"], b["visible"]
             # one landmark per feature and particle: the lower descriptor distance, then d^2, wins
-            resolve_conflicts(feature_of_slot, d2, dist, j_count)
+            if track_ids is None:
+                resolve_conflicts(feature_of_slot, d2, dist, j_count)
             hit = feature_of_slot >= 0
             pn, ps = np.nonzero(hit)
             if pn.size:
@@ -543,15 +578,18 @@ class ParticleFilter:
             else cfg.vision_min_ess_frac * effective_sample_size(self.weights()),
         )
         self.log_weights = self.log_weights + self._vision_exponent * log_lik
-        self._create_landmarks(features, unassociated, cam, r_wc, r_wb)
+        new = unassociated.mean(axis=0) > 0.5
+        if track_ids is not None:  # a track that has a landmark is not a new one, associated or not
+            new &= ~np.isin(track_ids, self.slot_track_ids[self.slot_alive])
+        self._create_landmarks(features, new, unassociated, cam, r_wc, r_wb, track_ids)
         return associated_count
 
     def _create_landmarks(
-        self, features: Features, unassociated: NDArray[np.bool_], cam: FloatArray, r_wc: FloatArray,
-        r_wb: FloatArray,
+        self, features: Features, new: NDArray[np.bool_], unassociated: NDArray[np.bool_], cam: FloatArray,
+        r_wc: FloatArray, r_wb: FloatArray, track_ids: NDArray[np.int64] | None = None,
     ) -> None:
         cfg = self.config
-        wanted = np.flatnonzero(unassociated.mean(axis=0) > 0.5)[: cfg.max_new_landmarks]
+        wanted = np.flatnonzero(new)[: cfg.max_new_landmarks]
         free = np.flatnonzero(~self.slot_alive)
         if len(free) < len(wanted):  # full: recycle the least recently seen slots not seen this frame
             stale = np.flatnonzero(self.slot_alive & (self.slot_last_seen < self._frame_count))
@@ -584,7 +622,10 @@ class ParticleFilter:
         self.slot_last_seen[slots] = self._frame_count
         self.slot_ids[slots] = np.arange(self._next_id, self._next_id + count)
         self._next_id += count
-        self.slot_descriptors[slots] = features.descriptors[feats]
+        if track_ids is None:
+            self.slot_descriptors[slots] = features.descriptors[feats]
+        else:
+            self.slot_track_ids[slots] = track_ids[feats]
 
     def _estimate(
         self, w: FloatArray, t_s: float, ess: float, associated: FloatArray, n_features: int
@@ -791,18 +832,54 @@ def _features_of(frame: Frame, config: LocalizationConfig) -> Features | None:
         return None
 
 
+class _TrackFront:
+    """The feature tracker over a frame stream (``association="track"``): each frame's :class:`Tracks`, or
+    None for an unreadable image (which ends every track). The tracker's flow prior gets the body motion
+    since the previous frame: the odometry's distance and the compass's yaw change where it has one."""
+
+    def __init__(self, config: LocalizationConfig) -> None:
+        self.tracker = FeatureTracker(config.tracker)
+        self._last: Odometry | None = None
+        self.ms: list[float] = []
+
+    def tracks(self, frame: Frame, compass_yaw_rad: float | None) -> Tracks | None:
+        t = time.perf_counter()
+        inc = odometry_increment(self._last, frame.odometry)
+        usable_odometry = [o for o in frame.odometry if np.all(np.isfinite(o.position_m))]
+        if usable_odometry:
+            self._last = usable_odometry[-1]
+        motion = None
+        if inc is not None:
+            yaw = inc.yaw_change_rad if compass_yaw_rad is None else compass_yaw_rad
+            motion = (inc.distance_m, yaw)
+        try:
+            result = self.tracker.track(frame.image, frame.camera, frame.camera_in_base, motion)
+        except ValueError:
+            self.tracker.reset()
+            return None
+        self.ms.append(1e3 * (time.perf_counter() - t))
+        return result
+
+
 class _Compass:
     """The visual compass over a frame stream: the yaw change since the previous frame, or None (first
-    frame, compass disabled, unreadable image, too few far-field tracks)."""
+    frame, compass disabled, unreadable image, too few far-field tracks, or rejected by the odometry:
+    :func:`arcticnav.vision.compass.agrees_with_odometry`; ``rejected`` counts those)."""
 
     def __init__(self, config: CompassConfig) -> None:
         self.config = config
         self._previous: NDArray[np.uint8] | None = None
+        self._last_odometry: Odometry | None = None
         self.ms: list[float] = []
+        self.rejected = 0
 
     def yaw_change(self, frame: Frame) -> float | None:
         if not self.config.enabled:
             return None
+        odometry = [o for o in frame.odometry if np.all(np.isfinite(o.position_m))]
+        wheels = odometry_increment(self._last_odometry, odometry)
+        if odometry:
+            self._last_odometry = odometry[-1]
         t = time.perf_counter()
         try:
             grey = compass.prepare(frame.image, self.config)
@@ -815,7 +892,15 @@ class _Compass:
         rows = compass.far_field_rows(frame.camera, frame.camera_in_base, self.config.margin_px)
         result = compass.relative_rotation(earlier, grey, frame.camera, rows, self.config)
         self.ms.append(1e3 * (time.perf_counter() - t))
-        return compass.body_yaw_change(result.rotation, frame.camera_in_base) if result.ok else None
+        if not result.ok:
+            return None
+        yaw = compass.body_yaw_change(result.rotation, frame.camera_in_base)
+        if wheels is not None:  # without odometry there is nothing to check against
+            moving = wheels.distance_m != 0.0 or wheels.yaw_change_rad != 0.0
+            if not compass.agrees_with_odometry(yaw, wheels.yaw_change_rad, moving=moving, config=self.config):
+                self.rejected += 1
+                return None
+        return yaw
 
 
 class _CompassTrack:
@@ -873,7 +958,7 @@ def localize(
     *,
     rng: np.random.Generator,
     on_frame: Callable[[int], None] | None = None,
-    features_of: Callable[[Frame], Features | None] | None = None,
+    features_of: Callable[[Frame], Features | Tracks | None] | None = None,
 ) -> SlamResult:
     """Run the GPS-fused particle filter over a frame stream (Algorithm 1 per frame).
 
@@ -884,14 +969,29 @@ def localize(
     accelerometer readings. The buffered frames are then filtered from the first one on, so every frame
     gets a pose.
 
-    ``features_of`` overrides the feature front end (e.g. cached features); by default
-    :func:`arcticnav.vision.features.detect_features` with ``config.features`` on each frame's image.
+    ``features_of`` overrides the feature front end (e.g. cached features; :class:`Tracks` are
+    associated by track id); by default, with ``config.association == "descriptor"``,
+    :func:`arcticnav.vision.features.detect_features` with ``config.features`` on each frame's image,
+    and with ``"track"`` the :class:`arcticnav.vision.tracks.FeatureTracker` with ``config.tracker``
+    (its flow prior gets the odometry's distance and the compass's yaw change).
     A frame whose image cannot be read gets no visual update (counted in ``bad_frames``).
     """
-    detect = features_of or (lambda f: _features_of(f, config))
+    track_front = _TrackFront(config) if features_of is None and config.association == "track" else None
     visual_compass = _Compass(config.compass)
+
+    def detect(frame: Frame, yaw: float | None) -> tuple[Features | None, NDArray[np.int64] | None]:
+        if track_front is not None:
+            out: Features | Tracks | None = track_front.tracks(frame, yaw)
+        elif features_of is not None:
+            out = features_of(frame)
+        else:
+            out = _features_of(frame, config)
+        if isinstance(out, Tracks):
+            return out.features, out.track_ids
+        return out, None
+
     heading_track = _CompassTrack()
-    buffer: list[tuple[Frame, Features | None, float | None]] = []
+    buffer: list[tuple[Frame, Features | None, float | None, NDArray[np.int64] | None]] = []
     odometry: list[Odometry] = []
     fixes: list[GpsFix] = []
     imu: list[FloatArray] = []
@@ -907,9 +1007,9 @@ def localize(
 
     used_compass: list[bool] = []
 
-    def run(frame: Frame, feats: Features | None, yaw: float | None) -> None:
+    def run(frame: Frame, feats: Features | None, yaw: float | None, ids: NDArray[np.int64] | None) -> None:
         t = time.perf_counter()
-        estimates.append(pf.step(frame, feats, yaw))
+        estimates.append(pf.step(frame, feats, yaw, ids))
         ms.append(1e3 * (time.perf_counter() - t))
         used_compass.append(yaw is not None)
 
@@ -939,12 +1039,12 @@ def localize(
         )
 
     for frame in frames:
-        feats = detect(frame)
+        yaw = visual_compass.yaw_change(frame)
+        feats, ids = detect(frame, yaw)
         if feats is None:
             bad += 1
-        yaw = visual_compass.yaw_change(frame)
         if pf is None:
-            buffer.append((_light(frame), feats, yaw))
+            buffer.append((_light(frame), feats, yaw, ids))
             odometry.extend(frame.odometry)
             heading_track.add(frame, yaw)
             fixes.extend(f for f in frame.gps if usable(f))
@@ -960,18 +1060,18 @@ def localize(
             if ready:
                 pf = start(buffer[0][0])
                 init_frames = len(buffer)
-                for f, fe, y in buffer:
-                    run(f, fe, y)
+                for f, fe, y, i in buffer:
+                    run(f, fe, y, i)
                 buffer = []
         else:
-            run(frame, feats, yaw)
+            run(frame, feats, yaw, ids)
         if on_frame is not None:
             on_frame(frame.index)
     if pf is None and buffer:
         pf = start(buffer[0][0])
         init_frames = len(buffer)
-        for f, fe, y in buffer:
-            run(f, fe, y)
+        for f, fe, y, i in buffer:
+            run(f, fe, y, i)
     if pf is None:
         raise ValueError("localize: the frame stream is empty")
     traj = Trajectory(
@@ -998,6 +1098,8 @@ def localize(
         "ms_per_frame": np.array(ms),
         "compass": np.array(used_compass),
         "compass_ms_per_frame": np.array(visual_compass.ms),
+        "compass_rejected": visual_compass.rejected,
+        "tracker_ms_per_frame": np.array(track_front.ms if track_front is not None else []),
         "initial_yaw_rad": init_state.yaw_rad,
         "initial_yaw_sigma_rad": init_state.yaw_sigma_rad,
         "init_frames": init_frames,

@@ -77,7 +77,7 @@ def relative_rotation(
     if earlier.shape != later.shape:
         raise ValueError(f"compass: frames differ in size: {earlier.shape} vs {later.shape}")
     none = CompassResult(np.eye(3), 0, False)
-    top = int(round(rows * config.scale))
+    top = round(rows * config.scale)
     if top < 8:
         return none
     # only the far-field band (and a window of slack below it) is read: a third of the frame or less
@@ -128,3 +128,20 @@ def body_yaw_change(rotation: FloatArray, camera_in_base: Pose) -> float:
     r_bc = quat_to_matrix(camera_in_base.orientation_wxyz)
     body = r_bc @ np.asarray(rotation, dtype=np.float64).T @ r_bc.T  # later body frame in the earlier one
     return float(np.arctan2(body[1, 0], body[0, 0]))
+
+
+def agrees_with_odometry(compass_yaw_rad: float, odometry_yaw_rad: float, *, moving: bool,
+                         config: CompassConfig) -> bool:
+    """Whether a compass yaw change may replace the odometry's for this frame.
+
+    The compass fits the largest rigidly rotating set of far-field tracks; a cloud bank drifting across
+    a textured sky, or a bright patch holding most of the corners, can outvote the mountains. Two checks
+    the odometry can make: a rover whose wheels did not move did not turn (``moving=False``: keep the
+    odometry's zero, whatever the sky does), and a turn the tracks report must agree with the wheels'
+    within ``odometry_gate_rad + odometry_gate_frac * |odometry yaw|`` (skid-steer slip makes the
+    odometry's yaw rate a few to ten per cent high in turns, so the gate grows with the turn).
+    """
+    if not moving:
+        return False
+    gate = config.odometry_gate_rad + config.odometry_gate_frac * abs(odometry_yaw_rad)
+    return bool(abs(compass_yaw_rad - odometry_yaw_rad) <= gate)
