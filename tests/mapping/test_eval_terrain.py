@@ -119,6 +119,12 @@ class _Tilted:
         x, y = np.asarray(x, float), np.asarray(y, float)
         return self.g[0] * x + self.g[1] * y + 2.0 * np.sin(x / 40.0) * np.cos(y / 55.0)
 
+    def gradient(self, x, y):
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        gx = self.g[0] + 2.0 / 40.0 * np.cos(x / 40.0) * np.cos(y / 55.0)
+        gy = self.g[1] - 2.0 / 55.0 * np.sin(x / 40.0) * np.sin(y / 55.0)
+        return np.stack([gx, gy], axis=-1)
+
 
 def test_regional_prior_reports_the_tilt_of_its_windows():
     sites = [_Tilted(0.03, -0.01), _Tilted(-0.05, 0.02)]
@@ -126,6 +132,9 @@ def test_regional_prior_reports_the_tilt_of_its_windows():
     expected = np.sqrt(np.mean(np.square([0.03, -0.01, -0.05, 0.02])))
     assert reg["gradient_rms"] == pytest.approx(expected, rel=0.15)
     assert reg["n_windows"] == 2 and reg["variance_m2"] > 0
+    # the two windows hold the same undulation: their variances agree, the prior factor is ~1
+    assert len(reg["window_variances_m2"]) == 2
+    assert 1.0 <= reg["variance_factor"] < 1.3
 
 
 def _write_point_shapefile(stem, xy, values):
@@ -166,3 +175,61 @@ def test_terrain_eval_end_to_end(tmp_path):
     assert m["checks"]["pass_gp_hull_le_1p1_trimesh"]
     assert m["table7"][-1]["gp_landmarks_slopes"]["rms_site_m"] < m["table7"][0]["gp_landmarks_slopes"]["rms_site_m"]
     assert (tmp_path / "table7_025.png").is_file() and (tmp_path / "truth.png").is_file()
+
+
+def test_hyperprior_is_centred_on_the_thesis_and_the_regional_prior():
+    from arcticnav.eval.terrain import TerrainEvalConfig, hyperprior_for
+
+    regional = {"variance_m2": 430.0, "lengthscale_m": 91.0, "gradient_rms": 0.2, "variance_factor": 3.2}
+    hp = hyperprior_for(TerrainEvalConfig(), regional)
+    assert [p.median for p in hp.variances] == [10.0, 430.0]
+    assert hp.variances[1].factor == 3.2  # the windows' spread
+    assert hyperprior_for(TerrainEvalConfig(), {**regional, "variance_factor": 1.2}).variances[1].factor == 2.0
+    assert hyperprior_for(TerrainEvalConfig(regional_variance_factor=5.0), regional).variances[1].factor == 5.0
+    assert hp.lengthscales[0].median == pytest.approx(np.sqrt(315.0), rel=1e-3)
+    assert hp.lengthscales[1] is None  # the regional length scale is held, not fitted
+    assert hp.elevation_noise_scale.median == 1.0 and hp.slope_noise_scale.median == 1.0
+    assert hyperprior_for(TerrainEvalConfig(fit_regional_variance=False), regional).variances[1] is None
+    assert hyperprior_for(TerrainEvalConfig(hyperprior=False), regional) is None
+    assert len(hyperprior_for(TerrainEvalConfig(), None).variances) == 1
+
+
+def test_map_fit_keeps_the_short_term_on_a_few_landmarks():
+    """8 SLAM-matched landmarks (25 % of the path): the MAP fit keeps a short-term variance near its prior
+    and fits the regional variance within its own (the ML fit collapsed the short term to ~0 on such sets)."""
+    from arcticnav.eval.terrain import TerrainEvalConfig, _fit_gp
+
+    cfg = TerrainEvalConfig()
+    path = s_path(BOUNDS)
+    obs = synthesise_observations(_Tilted(0.03, -0.01), path, BOUNDS, np.random.default_rng(0))
+    elev = obs.elevations(0.25, cfg.selection)
+    assert 4 <= len(elev) <= 15
+    regional = {"variance_m2": 4.0, "lengthscale_m": 50.0, "gradient_rms": 0.03}
+    lo, hi = elev.xy.min(0) - 50.0, elev.xy.max(0) + 50.0  # a small map box keeps the test fast
+    gp, _ = _fit_gp(cfg, (lo[0], hi[0], lo[1], hi[1]), elev, None, regional)
+    short, reg = gp.kernel_.parts
+    assert 10.0 / 5.0**3 < short.variance < 10.0 * 5.0**2
+    assert 4.0 / 3.0**3 < reg.variance < 4.0 * 3.0**3
+    assert reg.lengthscale == pytest.approx(50.0)
+
+
+@pytest.mark.parametrize("regional_l", [None, 68.0, 129.0])
+def test_fit_lengthscale_floor_is_what_the_map_basis_resolves(regional_l):
+    from arcticnav.eval.terrain import TerrainEvalConfig, _min_lengthscale
+    from arcticnav.mapping import SquaredExponential
+    from arcticnav.mapping.gp import HilbertBasis, basis_margin_m
+
+    cfg = TerrainEvalConfig()
+    regional = None if regional_l is None else {"lengthscale_m": regional_l}
+    l_min = _min_lengthscale(cfg, BOUNDS, regional)
+    assert 8.0 < l_min < 16.0
+
+    def basis(l):
+        k = SquaredExponential(1.0, l)
+        if regional_l is not None:
+            k = k + SquaredExponential(1.0, regional_l)
+        return HilbertBasis.for_region(BOUNDS, l, max_basis=cfg.max_basis, margin_m=basis_margin_m(k, 2.5))
+
+    assert basis(l_min).size <= cfg.max_basis
+    with pytest.raises(ValueError, match="basis functions"):
+        basis(0.9 * l_min)

@@ -14,11 +14,14 @@ on the 549 m switchback run; the camera-slope projection's range and the filter'
   averaged on a 5 m grid within 2.5 m of each node (:func:`arcticnav.mapping.observations.grid_slopes`,
   with the attitude share of the error not averaging down within a node).
 
-The GP's kernel is a short SE term fitted by eq 75 plus, by default, a regional SE term held fixed at
-values read from terrain other than the mapped site (:func:`regional_prior`); the mean plane is
-marginalised (``TerrainGP.mean_prior_std``), its gradient with the prior ``N(0, gradient_rms^2)`` of the
-same regional windows, so its uncertainty is part of the std that the coverage figures score; the
-hyperparameters are refitted once about the generalised-least-squares plane (slopes included).
+The GP's kernel is a short SE term plus, by default, a regional SE term whose length scale and prior
+come from terrain other than the mapped site (:func:`regional_prior`). The hyperparameters are a
+maximum-a-posteriori fit (eq 75 plus weak log-normal hyperpriors, :func:`hyperprior_for`: the short term
+centred on the thesis's alpha = 10 m^2, l = sqrt(315) m, the noise scales on 1, the regional variance on
+the regional prior's); the landmarks-only fit rescales the regional variance and the map with slopes
+holds that value. The mean plane is marginalised (``TerrainGP.mean_prior_std``), its gradient with the
+prior ``N(0, gradient_rms^2)`` of the same regional windows, in the map and in the fit's likelihood alike,
+so its uncertainty is part of the std that the coverage figures score.
 
 This module does file I/O and plotting (it is ``eval/``); the mapping core does neither.
 """
@@ -377,12 +380,41 @@ class TerrainEvalConfig:
     #: refits of the hyperparameters about the generalised-least-squares plane of the previous fit (which
     #: uses the slopes too); 0: the fit holds the elevations' least-squares plane fixed
     plane_refits: int = 1
+    #: the fit's likelihood marginalises the plane with the map's own prior (``mean_prior_std``), as the map
+    #: does: one fit of the map's model, no refits (``plane_refits`` then unused); False: a fixed plane
+    fit_marginalises_plane: bool = True
     #: lower bound of the fitted slope noise scale: the stated node variance includes the attitude error,
     #: which is correlated across neighbouring nodes, so a white-noise fit reads it as terrain and scales it down
     min_slope_noise_scale: float = 0.0
     #: fit the two noise scales (eq 75); False keeps the stated landmark and slope variances
     fit_noise: bool = True
     fit_max_iter: int = 40
+    #: maximum a posteriori fit: weak log-normal priors on the hyperparameters (``mapping.hyperparameters.
+    #: Hyperprior``), centred on values that do not read the mapped site; False: maximum likelihood (eq 75)
+    hyperprior: bool = True
+    #: (median, factor) of the short SE term's variance [m^2] and length scale [m]: the thesis's alpha = 10,
+    #: gamma = 315 (l = sqrt(315) = 17.7 m), a factor 5 and 3 at 1 sigma
+    short_variance_prior: tuple[float, float] = (10.0, 5.0)
+    short_lengthscale_prior: tuple[float, float] = (math.sqrt(315.0), 3.0)
+    #: factor of the noise scales' prior (median 1: the stated variances); None: flat
+    noise_scale_prior_factor: float | None = 3.0
+    #: with the regional prior and ``hyperprior``: fit the regional term's variance too, within a log-normal
+    #: prior at the regional value (its length scale stays fixed); False: hold it at the regional value
+    fit_regional_variance: bool = True
+    #: that prior's factor; None: the spread of the regional windows' own variances
+    #: (``regional_prior(...)["variance_factor"]``), at least ``min_regional_variance_factor``
+    regional_variance_factor: float | None = None
+    min_regional_variance_factor: float = 2.0
+    #: the map with slopes holds the regional variance that the landmarks-only fit found (the slope nodes
+    #: carry gradient power at every scale between the two terms, which a fixed-length regional term soaks
+    #: up at 10-100x its prior variance); False: the slopes' fit rescales it too
+    regional_variance_from_landmarks: bool = True
+    #: the map uses each fitted variance's posterior mean (Laplace approximation about the MAP fit:
+    #: ``alpha exp(s^2 / 2)``), not its mode: the far-field predictive variance is linear in the variances,
+    #: so this averages the std over their uncertainty (a corridor of data pins a 100 m term's variance to
+    #: within a factor ~2 at best); False (default): the mode. Measured on Hintereisferner (6 m grid): the
+    #: GP/trimesh hull ratio 0.98 -> 1.15 and the tightest coverage 0.78 -> 0.82, so not adopted
+    variance_posterior_mean: bool = False
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     #: 1-sigma <= 5 m as in the thesis; no initial-range test: the SLAM archive at 0.07 landmarks per metre has
@@ -454,9 +486,17 @@ def regional_prior(
         sse = float(np.sum((v * b - gamma[use]) ** 2))
         if sse < best[0]:
             best = (sse, v, float(l))
+    # the spread of the windows' own variances at that length scale: how far one site-sized draw of this
+    # terrain strays from the median (the width of the map's prior on the regional variance); the
+    # predictive spread of a new draw from n windows is sqrt(1 + 1/n) times the sample's
+    b = 1.0 - np.exp(-0.5 * (h[use] / best[2]) ** 2)
+    per_window = np.maximum(np.asarray(gammas)[:, use] @ b / (b @ b), 1e-12)
+    log_sd = float(np.std(np.log(per_window), ddof=1)) if n > 1 else 0.0
     return {"variance_m2": best[1], "lengthscale_m": best[2], "n_windows": n,
             "residual_std_m": float(np.sqrt(np.mean(resid_var))),
-            "gradient_rms": float(np.sqrt(np.mean(np.square(tilts))))}
+            "gradient_rms": float(np.sqrt(np.mean(np.square(tilts)))),
+            "window_variances_m2": per_window.tolist(),
+            "variance_factor": math.exp(log_sd * math.sqrt(1.0 + 1.0 / n))}
 
 
 def _training_terrain(cfg: TerrainEvalConfig) -> tuple[TrueTerrain | list[TrueTerrain], FloatArray, str]:
@@ -468,7 +508,7 @@ def _training_terrain(cfg: TerrainEvalConfig) -> tuple[TrueTerrain | list[TrueTe
                         size_m=cfg.site_size_m, cell_m=1.0)
         d = cfg.site_size_m
         centres = np.array([(i * d, j * d) for i in (-1, 0, 1) for j in (-1, 0, 1) if (i, j) != (0, 0)])
-        return site.background, centres, f"regional DEM: the 8 site-sized windows around the site"
+        return site.background, centres, "regional DEM: the 8 site-sized windows around the site"
     from arcticnav.sim.terrain import generate
 
     seeds = [cfg.seed + 1000 + k for k in range(8)]  # as many windows as around a real site
@@ -507,19 +547,63 @@ def _kernel_summary(kernel) -> list[dict]:
     return [{"variance_m2": p.variance, "lengthscale_m": p.lengthscale} for p in kernel.parts]
 
 
+def hyperprior_for(cfg: TerrainEvalConfig, regional: dict | None = None):
+    """The MAP fit's priors: per short term the thesis-centred ones of ``cfg``; the regional term's variance
+    at the regional value, as wide as the regional windows' own variances spread (or
+    ``regional_variance_factor``); the noise scales at 1. None if ``cfg.hyperprior`` is off. Nothing here
+    reads the mapped site."""
+    from arcticnav.mapping.hyperparameters import Hyperprior, LogNormal
+
+    if not cfg.hyperprior:
+        return None
+    n_short = len(cfg.kernel_terms)
+    variances: list[LogNormal | None] = [LogNormal(*cfg.short_variance_prior)] * n_short
+    lengthscales: list[LogNormal | None] = [LogNormal(*cfg.short_lengthscale_prior)] * n_short
+    if regional is not None:
+        f = cfg.regional_variance_factor
+        if f is None:
+            f = max(float(regional.get("variance_factor", 0.0)), cfg.min_regional_variance_factor)
+        variances.append(LogNormal(regional["variance_m2"], f) if cfg.fit_regional_variance else None)
+        lengthscales.append(None)
+    noise = None if cfg.noise_scale_prior_factor is None else LogNormal(1.0, cfg.noise_scale_prior_factor)
+    return Hyperprior(tuple(variances), tuple(lengthscales), noise, noise)
+
+
+def _min_lengthscale(cfg: TerrainEvalConfig, bounds, regional: dict | None) -> float:
+    """Shortest short-term length scale the site's map can represent within ``cfg.max_basis`` (the
+    reduced-rank basis needs ``M`` per axis ``>= 4.5 * 2 L / (pi l)`` over the site plus its margin, the
+    longer of 2.5 short or 1 regional length scale); the fit is bounded by it (a few landmarks alone can
+    put the short term at 8 m, which the 600 m map cannot resolve)."""
+    factor, per_axis = 4.5, math.floor(math.sqrt(cfg.max_basis))
+    side = max(bounds[1] - bounds[0], bounds[3] - bounds[2])
+    long = 0.0 if regional is None else float(regional["lengthscale_m"])
+    # half = side / 2 + max(2.5 l, long); l >= factor * 2 * half / (pi * per_axis), solved for l
+    k = factor * 2.0 / (math.pi * per_axis)
+    l_min = k * (0.5 * side + long)
+    if 2.5 * l_min > long:
+        l_min = k * 0.5 * side / (1.0 - 2.5 * k)
+    return 1.02 * l_min
+
+
 def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None,
-            regional: dict | None = None) -> tuple[TerrainGP, float]:
+            regional: dict | None = None, regional_variance_m2: float | None = None) -> tuple[TerrainGP, float]:
+    """Fit the hyperparameters (MAP or eq 75) and build the map; ``regional_variance_m2`` holds the regional
+    term at that variance (e.g. the landmarks-only fit's) instead of fitting it."""
     from arcticnav.mapping.hyperparameters import fit_hyperparameters
 
     t0 = time.perf_counter()
+    if regional is not None and regional_variance_m2 is not None:
+        regional = {**regional, "variance_m2": float(regional_variance_m2)}
     kernel, se, sd = initial_kernel(cfg), 1.0, 1.0
     fixed_l, fixed_v = cfg.fixed_lengthscales, None
     prior_std, centre = cfg.mean_prior_std, None
+    hyperprior = hyperprior_for(cfg, regional)
     if regional is not None:
         kernel = kernel + SquaredExponential(regional["variance_m2"], regional["lengthscale_m"])
         n = len(kernel.parts)
         fixed_l = tuple(cfg.fixed_lengthscales or (False,) * (n - 1)) + (True,)
-        fixed_v = (False,) * (n - 1) + (True,)
+        fit_regional = hyperprior is not None and cfg.fit_regional_variance and regional_variance_m2 is None
+        fixed_v = (False,) * (n - 1) + (not fit_regional,)
         if cfg.regional_gradient_prior and cfg.mean == "plane" and prior_std is not None:
             prior_std, centre = (prior_std[0], regional["gradient_rms"]), (0.0, 0.0)
 
@@ -529,18 +613,25 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
                          mean_prior_gradient=centre).fit(elevations=elev, slopes=slopes)
 
     if cfg.optimize:
-        gradient = None
-        for k in range(1 + (cfg.plane_refits if cfg.mean == "plane" else 0)):
+        marginal = cfg.fit_marginalises_plane and prior_std is not None and cfg.mean != "zero"
+        gradient = centre if marginal else None
+        refits = 0 if marginal or cfg.mean != "plane" else cfg.plane_refits
+        for k in range(1 + refits):
             if k:
                 # the map's plane: the GLS one of the last fit, slopes included (its gradient), held fixed
                 gradient = build(kernel, se, sd).mean_surface[1]
             res = fit_hyperparameters(elev, slopes, kernel=kernel, solver=cfg.solver, mean=cfg.mean,
-                                      mean_gradient=gradient, elevation_noise_scale=se, slope_noise_scale=sd,
+                                      mean_gradient=gradient, mean_prior_std=prior_std if marginal else None,
+                                      elevation_noise_scale=se, slope_noise_scale=sd,
                                       fit_noise=cfg.fit_noise,
                                       fixed_lengthscales=fixed_l, fixed_variances=fixed_v,
-                                      max_iter=cfg.fit_max_iter)
+                                      hyperprior=hyperprior, max_iter=cfg.fit_max_iter,
+                                      lengthscale_bounds_m=(_min_lengthscale(cfg, bounds, regional), 5000.0),
+                                      laplace=cfg.variance_posterior_mean and k == refits)
             kernel, se, sd = res.kernel, res.elevation_noise_scale, max(res.slope_noise_scale,
                                                                          cfg.min_slope_noise_scale)
+            if res.log_std is not None:
+                kernel = res.posterior_mean_kernel()
     return build(kernel, se, sd), time.perf_counter() - t0
 
 
@@ -601,7 +692,10 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
         hull_mask = mesh.contains(cells).reshape(truth.shape)
         tri = mesh.predict_grid(bounds, cfg.resolution_m)
         gp_l, t_l = _fit_gp(cfg, bounds, elev, None, regional)
-        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes, regional)
+        held = None
+        if regional is not None and cfg.hyperprior and cfg.fit_regional_variance and cfg.regional_variance_from_landmarks:
+            held = gp_l.kernel_.parts[-1].variance
+        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes, regional, held)
         g_l = gp_l.predict_grid(bounds, cfg.resolution_m)
         g_ls = gp_ls.predict_grid(bounds, cfg.resolution_m)
         row = {"fraction": frac, "n_landmarks": len(elev), "n_slope_nodes": len(slopes),
@@ -662,6 +756,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                  "dem_path": cfg.dem_path, "truth_std_m": float(truth.std()),
                  "path_length_m": float(np.sum(np.hypot(*np.diff(path, axis=0).T)))},
         "regional_prior": regional,
+        "hyperprior": None if hyperprior_for(cfg, regional) is None else asdict(hyperprior_for(cfg, regional)),
         "mean_prior_std": cfg.mean_prior_std,
         "table7": rows,
         "checks": checks,
