@@ -67,7 +67,10 @@ class PointWorld:
         return pts, desc
 
 
-def observe(points: np.ndarray, desc: np.ndarray, pose: Pose, rng: np.random.Generator, max_features: int) -> Features:
+def observe(points: np.ndarray, desc: np.ndarray, pose: Pose, rng: np.random.Generator, max_features: int,
+            by_track: bool = False) -> tuple[Features, np.ndarray | None]:
+    """The nearest visible points as features, and with ``by_track`` their track ids (a point's id: its
+    coordinates' bits, unique in this world) with empty descriptors, as the feature tracker gives them."""
     r_wb = quat_to_matrix(pose.orientation_wxyz)
     r_wc = r_wb @ quat_to_matrix(CAMERA_IN_BASE.orientation_wxyz)
     cam = pose.position_m + r_wb @ CAMERA_IN_BASE.position_m
@@ -79,7 +82,11 @@ def observe(points: np.ndarray, desc: np.ndarray, pose: Pose, rng: np.random.Gen
     ok = np.flatnonzero(front & (u > 1) & (u < CAMERA.width_px - 2) & (v > 1) & (v < CAMERA.height_px - 2))
     ok = ok[np.argsort(pc[ok, 2])][:max_features]  # the nearest, as on snow
     uv = np.column_stack([u[ok], v[ok]]) + 0.7 * rng.standard_normal((len(ok), 2))
-    return Features(uv, desc[ok], cv2.NORM_L2)
+    if not by_track:
+        return Features(uv, desc[ok], cv2.NORM_L2), None
+    xy = np.ascontiguousarray(points[ok, :2])
+    ids = xy[:, 0].copy().view(np.int64) ^ (xy[:, 1].copy().view(np.int64) * 31)
+    return Features(uv, np.zeros((len(ok), 0), np.uint8), cv2.NORM_HAMMING), ids
 
 
 def rss_mib() -> float:
@@ -101,12 +108,14 @@ def main() -> None:
     parser.add_argument("--timed-frames", type=int, default=300, help="frames timed for the ms/frame figure")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keep-archive", action="store_true", help="keep culled landmarks in memory")
+    parser.add_argument("--association", choices=("descriptor", "track"), default="descriptor",
+                        help="associate by descriptor (the thesis), or by track id (the feature tracker's)")
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
 
     rng = np.random.default_rng(args.seed)
     world = PointWorld(rng, density_per_m2=3.0)
-    cfg = LocalizationConfig(particles=args.particles, max_landmarks=args.landmarks,
+    cfg = LocalizationConfig(particles=args.particles, max_landmarks=args.landmarks, association=args.association,
                              max_new_landmarks=args.new_per_frame)
     streamed = {"landmarks": 0, "bytes": 0}
 
@@ -150,10 +159,10 @@ def main() -> None:
         if k % round(frame_dt / dt) == 0:
             pose = Pose(np.array([x, y, 0.16]), quat_from_euler(0, 0, yaw))
             pts, desc = world.near(pose.position_m[:2])
-            feats = observe(pts, desc, pose, rng, args.features)
+            feats, track_ids = observe(pts, desc, pose, rng, args.features, args.association == "track")
             frame = Frame(index, t, np.zeros((1, 1, 3), np.uint8), CAMERA, CAMERA_IN_BASE, gps, odo, imu)
             t0, c0 = time.perf_counter(), time.process_time()
-            estimate = pf.step(frame, feats)
+            estimate = pf.step(frame, feats, track_ids=track_ids)
             times_ms.append(1e3 * (time.perf_counter() - t0))
             cpu_ms.append(1e3 * (time.process_time() - c0))
             active.append(estimate.active_landmarks)
@@ -191,6 +200,7 @@ def main() -> None:
         "rss_mib_by_distance": [[round(d, 1), round(r, 1)] for d, r, _, _ in memory],
         "archived_landmarks_end": pf.archived_count,
         "archive_in_memory": bool(args.keep_archive),
+        "association": args.association,
         "archive_streamed_mib": streamed["bytes"] / 2**20,
         "archive_bytes_per_landmark": 8 * (1 + 3 + 9 + 1),
         "filter_state_mib": sum(v.nbytes for v in vars(pf).values() if isinstance(v, np.ndarray)) / 2**20,
