@@ -60,7 +60,8 @@ def build_problem(seed: int = 0):
     terrain = generate("undulating", seed=seed).drivable
     rng = np.random.default_rng(seed)
     path = s_path(BOUNDS, length_m=540.0)
-    obs = synthesise_observations(terrain, path, BOUNDS, rng, landmarks=LandmarkSynthesis(n_candidates=12000))
+    obs = synthesise_observations(terrain, path, BOUNDS, rng,
+                                  landmarks=LandmarkSynthesis.thesis_density(n_candidates=12000))
     elev = obs.elevations(1.0)
     if len(elev) < N_ELEVATIONS:
         raise RuntimeError(f"only {len(elev)} landmarks pass the selection; raise n_candidates")

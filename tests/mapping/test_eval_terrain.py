@@ -137,6 +137,40 @@ def test_regional_prior_reports_the_tilt_of_its_windows():
     assert 1.0 <= reg["variance_factor"] < 1.3
 
 
+def test_robust_tilt_prior_ignores_one_steep_window():
+    """The median statistic is 1.4826 median |g| over the windows' tilt components: one valley-wall window
+    inflates the RMS several-fold but moves the robust scale by one rank only."""
+    gentle = [(0.03, -0.02), (-0.04, 0.01), (0.02, 0.04), (-0.01, -0.03), (0.05, 0.02), (-0.02, -0.05), (0.01, 0.03)]
+    sites = [_Tilted(gx, gy) for gx, gy in gentle] + [_Tilted(0.6, -0.5)]
+    rms = regional_prior(sites, np.zeros((1, 2)), window_m=400.0)
+    med = regional_prior(sites, np.zeros((1, 2)), window_m=400.0, tilt_statistic="median")
+    tilts = np.array(med["window_tilts"])
+    assert tilts.shape == (8, 2)
+    assert np.abs(tilts).ravel() == pytest.approx(np.abs(np.array(gentle + [(0.6, -0.5)])).ravel(), abs=0.01)
+    comps = np.abs(np.array(gentle + [(0.6, -0.5)])).ravel()
+    assert med["gradient_median_std"] == pytest.approx(1.4826 * np.median(comps), rel=0.1)
+    assert med["gradient_std"] == med["gradient_median_std"] and med["tilt_statistic"] == "median"
+    assert rms["gradient_std"] == rms["gradient_rms"] and rms["tilt_statistic"] == "rms"
+    # the gentle windows' own spread is ~0.03 m/m; the steep window drives the RMS to ~0.2
+    gentle_rms = np.sqrt(np.mean(np.square(gentle)))
+    assert med["gradient_median_std"] < 1.5 * gentle_rms
+    assert rms["gradient_rms"] > 4.0 * gentle_rms
+    # same windows, same variogram: only the tilt statistic differs
+    assert med["variance_m2"] == rms["variance_m2"]
+    with pytest.raises(ValueError, match="tilt_statistic"):
+        regional_prior(sites, np.zeros((1, 2)), tilt_statistic="mean")
+
+
+def test_robust_and_rms_tilt_agree_on_gaussian_tilts():
+    """For tilts drawn from N(0, s^2) both statistics estimate s (the robust one is consistent, not biased)."""
+    rng = np.random.default_rng(4)
+    s = 0.05
+    sites = [_Tilted(*rng.normal(0.0, s, 2)) for _ in range(40)]
+    med = regional_prior(sites, np.zeros((1, 2)), window_m=400.0, tilt_statistic="median")
+    assert med["gradient_median_std"] == pytest.approx(s, rel=0.25)
+    assert med["gradient_rms"] == pytest.approx(s, rel=0.2)
+
+
 def _write_point_shapefile(stem, xy, values):
     n = len(xy)
     recs = b"".join(struct.pack(">ii", i + 1, 10) + struct.pack("<i2d", 1, *p) for i, p in enumerate(xy))

@@ -20,8 +20,9 @@ maximum-a-posteriori fit (eq 75 plus weak log-normal hyperpriors, :func:`hyperpr
 centred on the thesis's alpha = 10 m^2, l = sqrt(315) m, the noise scales on 1, the regional variance on
 the regional prior's); the landmarks-only fit rescales the regional variance and the map with slopes
 holds that value. The mean plane is marginalised (``TerrainGP.mean_prior_std``), its gradient with the
-prior ``N(0, gradient_rms^2)`` of the same regional windows, in the map and in the fit's likelihood alike,
-so its uncertainty is part of the std that the coverage figures score.
+prior ``N(0, gradient_std^2)`` of the same regional windows (their tilts' RMS by default;
+``gradient_prior_statistic``), in the map and in the fit's likelihood alike, so its uncertainty is part of
+the std that the coverage figures score.
 
 This module does file I/O and plotting (it is ``eval/``); the mapping core does neither.
 """
@@ -374,9 +375,13 @@ class TerrainEvalConfig:
     mean: str = "plane"
     #: prior std of the mean plane's (offset [m], gradient [m/m]), marginalised; None: a fixed plane
     mean_prior_std: tuple[float, float] | None = (100.0, 0.5)
-    #: with the regional prior: the plane gradient's prior is N(0, gradient_rms^2) of the regional windows
+    #: with the regional prior: the plane gradient's prior is N(0, gradient_std^2) of the regional windows
     #: (:func:`regional_prior`) instead of a vague one centred on the elevations' own plane
     regional_gradient_prior: bool = True
+    #: the windows' tilt spread that sets that prior's std: "rms" (the RMS of the tilt components) or
+    #: "median" (robust: 1.4826 x the median |component|, the Gaussian-consistent scale about 0 that one
+    #: steep window, e.g. a valley wall, cannot move by more than one rank)
+    gradient_prior_statistic: str = "rms"
     #: refits of the hyperparameters about the generalised-least-squares plane of the previous fit (which
     #: uses the slopes too); 0: the fit holds the elevations' least-squares plane fixed
     plane_refits: int = 1
@@ -433,6 +438,7 @@ def regional_prior(
     cell_m: float = 10.0,
     lags_m: tuple[float, float] = (60.0, 300.0),
     lengthscales_m: FloatArray | None = None,
+    tilt_statistic: str = "rms",
 ) -> dict:
     """A regional SE term (variance, length scale) from terrain *other than* the mapped site.
 
@@ -448,14 +454,20 @@ def regional_prior(
     The windows' least-squares tilts give the prior of the map's plane gradient: ``gradient_rms``, the
     RMS of their gradient components (about 0; a site-sized window of this terrain is tilted by about
     that much), which keeps a plane fitted to a few hundred metres of traverse from extrapolating a
-    local gradient across the site as if any tilt up to 0.5 m/m were as likely.
+    local gradient across the site as if any tilt up to 0.5 m/m were as likely. ``tilt_statistic="median"``
+    uses the robust scale instead, ``gradient_median_std = 1.4826 median |g|`` over the tilt components
+    (consistent for ``g ~ N(0, s^2)``: ``median |g| = 0.6745 s``), the tilt's analogue of the median
+    variogram: a few steep windows (valley walls) move it by a rank each, not by their square.
 
     Returns
     -------
     dict
         ``variance_m2``, ``lengthscale_m``, ``n_windows``, ``residual_std_m`` (mean over windows),
-        ``gradient_rms`` [m/m].
+        ``gradient_rms`` and ``gradient_median_std`` [m/m], ``gradient_std`` (the one ``tilt_statistic``
+        picks: the plane gradient prior's std), ``tilt_statistic``, ``window_tilts`` (per window, x and y).
     """
+    if tilt_statistic not in ("rms", "median"):
+        raise ValueError(f"tilt_statistic must be 'rms' or 'median', got {tilt_statistic!r}")
     half = 0.5 * window_m
     ax = np.arange(-half + 0.5 * cell_m, half, cell_m)
     gx, gy = np.meshgrid(ax, ax)
@@ -492,9 +504,15 @@ def regional_prior(
     b = 1.0 - np.exp(-0.5 * (h[use] / best[2]) ** 2)
     per_window = np.maximum(np.asarray(gammas)[:, use] @ b / (b @ b), 1e-12)
     log_sd = float(np.std(np.log(per_window), ddof=1)) if n > 1 else 0.0
+    # the plane gradient prior's std: RMS, or its robust analogue (median |g| of N(0, s^2) is 0.6745 s)
+    g_abs = np.abs(np.asarray(tilts)).ravel()
+    g_rms = float(np.sqrt(np.mean(g_abs ** 2)))
+    g_med = float(np.median(g_abs) / 0.6744897501960817)
     return {"variance_m2": best[1], "lengthscale_m": best[2], "n_windows": n,
             "residual_std_m": float(np.sqrt(np.mean(resid_var))),
-            "gradient_rms": float(np.sqrt(np.mean(np.square(tilts)))),
+            "gradient_rms": g_rms, "gradient_median_std": g_med,
+            "gradient_std": g_med if tilt_statistic == "median" else g_rms, "tilt_statistic": tilt_statistic,
+            "window_tilts": np.asarray(tilts).tolist(),
             "window_variances_m2": per_window.tolist(),
             "variance_factor": math.exp(log_sd * math.sqrt(1.0 + 1.0 / n))}
 
@@ -605,7 +623,7 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
         fit_regional = hyperprior is not None and cfg.fit_regional_variance and regional_variance_m2 is None
         fixed_v = (False,) * (n - 1) + (not fit_regional,)
         if cfg.regional_gradient_prior and cfg.mean == "plane" and prior_std is not None:
-            prior_std, centre = (prior_std[0], regional["gradient_rms"]), (0.0, 0.0)
+            prior_std, centre = (prior_std[0], regional.get("gradient_std", regional["gradient_rms"])), (0.0, 0.0)
 
     def build(kernel, se: float, sd: float) -> TerrainGP:
         return TerrainGP(kernel, mean=cfg.mean, solver=cfg.solver, domain=bounds, elevation_noise_scale=se,
@@ -684,7 +702,8 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
     regional = None
     if cfg.regional_prior:
         train, centres, source = _training_terrain(cfg)
-        regional = {**regional_prior(train, centres, window_m=cfg.site_size_m), "source": source}
+        regional = {**regional_prior(train, centres, window_m=cfg.site_size_m,
+                                     tilt_statistic=cfg.gradient_prior_statistic), "source": source}
     for frac in cfg.fractions:
         elev = obs.elevations(frac, cfg.selection)
         slopes = obs.slopes(frac)
