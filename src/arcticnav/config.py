@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat
 
 
 class _Model(BaseModel):
@@ -371,6 +371,11 @@ class LocalizationConfig(_Model):
     rho_sigma_frac: float = Field(0.5, gt=0, description="initial inverse-depth sigma / rho (eq 44 prior)")
     rho_far_sigma_per_m: float = Field(
         0.02, gt=0, description="initial inverse-depth sigma of landmarks at infinity (rho = 0) [1/m]"
+    )
+    rho_tilt_sigma_deg: tuple[NonNegativeFloat, NonNegativeFloat] = Field(
+        (0.0, 0.0), description="(pitch, roll) 1-sigma of the ground ahead against the rover's up axis, "
+        "propagated into the initial inverse-depth variance (landmarks.initialize; beyond the thesis; "
+        "(0, 0): the thesis's rho_sigma_frac prior alone) [deg]"
     )
     max_init_range_m: float = Field(
         60.0, gt=0, description="ground-plane intersections farther than this start at rho = 0 [m]"

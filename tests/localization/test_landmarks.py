@@ -165,3 +165,61 @@ def test_to_euclidean_rejects_infinite_landmarks_and_propagates_covariance():
     assert ray @ pcov[0] @ ray == pytest.approx(16.0**2 * 1e-4, rel=1e-6)
     with pytest.raises(ValueError):
         to_euclidean(np.array([[0.0, 0.0, 0.0]]), cov, np.zeros((1, 3)))
+
+
+def _ground_pixels(rot: np.ndarray, cam: np.ndarray, points: np.ndarray) -> np.ndarray:
+    pc = (points - cam) @ rot  # rows: R^T (p - c)
+    return np.stack([CAMERA.fx_px * pc[:, 0] / pc[:, 2] + CAMERA.cx_px,
+                     CAMERA.fy_px * pc[:, 1] / pc[:, 2] + CAMERA.cy_px], axis=-1)
+
+
+def test_ground_tilt_sigma_adds_the_propagated_rho_variance():
+    """The added inverse-depth variance is (d rho / d pitch)^2 sp^2 + (d rho / d roll)^2 sr^2, the
+    derivatives taken by tilting the ground plane about its point below the camera (finite differences
+    of eq 44 itself); relative to rho it grows with the range, (0, 0) is the thesis's prior."""
+    yaw = 0.4
+    rot = _camera(yaw, pitch_down=0.17)
+    cam = np.array([2.0, -1.0, 0.4])
+    up = np.array([0.0, 0.0, 1.0])
+    fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    left = np.cross(up, fwd)
+    ground = cam - 0.4 * up
+    points = ground + np.array([r * fwd + s * left for r, s in [(3.0, 0.0), (8.0, 1.5), (20.0, -3.0), (40.0, 6.0)]])
+    pix = _ground_pixels(rot, cam, points)
+    opts = {"pixel_sigma_px": 1.0, "rho_sigma_frac": 0.5, "rho_far_sigma_per_m": 0.02, "max_range_m": 100.0}
+    sp, sr = np.radians(0.6), np.radians(0.3)
+    lm0, cov0, _ = initialize(pix, cam, rot, up, ground, CAMERA, **opts)
+    lm, cov, _ = initialize(pix, cam, rot, up, ground, CAMERA, tilt_sigma_rad=(sp, sr), forward_axes=fwd, **opts)
+    np.testing.assert_allclose(lm, lm0)  # the state is unchanged, only its variance
+    np.testing.assert_allclose(cov0[:, 2, 2], (0.5 * lm0[:, 2]) ** 2)
+    eps = 1e-6
+    deriv = []
+    for axis in (left, -fwd):  # pitch: the normal tips towards forward; roll: towards the side
+        tilted = up * np.cos(eps) + np.cross(axis, up) * np.sin(eps)
+        lm_t, _, _ = initialize(pix, cam, rot, tilted, ground, CAMERA, **opts)
+        deriv.append((lm_t[:, 2] - lm0[:, 2]) / eps)
+    expected = cov0[:, 2, 2] + deriv[0] ** 2 * sp**2 + deriv[1] ** 2 * sr**2
+    np.testing.assert_allclose(cov[:, 2, 2], expected, rtol=1e-4)
+    # straight ahead d rho / d pitch ~ cos(depression) / H
+    assert abs(deriv[0][0]) == pytest.approx(np.cos(np.arctan2(0.4, 3.0)) / 0.4, rel=1e-4)
+    rel_sigma = np.sqrt(cov[:, 2, 2]) / lm[:, 2]
+    assert np.all(np.diff(rel_sigma) > 0) and rel_sigma[0] < 0.52 and rel_sigma[-1] > 1.0
+    # the angular block is untouched
+    np.testing.assert_allclose(cov[:, :2, :2], cov0[:, :2, :2])
+
+
+def test_isotropic_ground_tilt_needs_no_forward_axis():
+    rot = _camera(0.0)
+    cam = np.array([0.0, 0.0, 0.4])
+    up = np.array([0.0, 0.0, 1.0])
+    pix = _ground_pixels(rot, cam, np.array([[5.0, 1.0, 0.0], [12.0, -2.0, 0.0]]))
+    opts = {"pixel_sigma_px": 1.0, "rho_sigma_frac": 0.5, "rho_far_sigma_per_m": 0.02, "max_range_m": 100.0}
+    s = np.radians(0.5)
+    _, a, _ = initialize(pix, cam, rot, up, np.zeros(3), CAMERA, tilt_sigma_rad=(s, s), **opts)
+    _, b, _ = initialize(pix, cam, rot, up, np.zeros(3), CAMERA, tilt_sigma_rad=(s, s),
+                         forward_axes=np.array([1.0, 0.0, 0.0]), **opts)
+    np.testing.assert_allclose(a, b)
+    with pytest.raises(ValueError, match="forward_axes"):
+        initialize(pix, cam, rot, up, np.zeros(3), CAMERA, tilt_sigma_rad=(s, 0.0), **opts)
+    with pytest.raises(ValueError, match="tilt_sigma_rad"):
+        initialize(pix, cam, rot, up, np.zeros(3), CAMERA, tilt_sigma_rad=(-s, -s), **opts)

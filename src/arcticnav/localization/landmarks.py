@@ -106,6 +106,8 @@ def initialize(
     rho_sigma_frac: float,
     rho_far_sigma_per_m: float,
     max_range_m: float,
+    tilt_sigma_rad: tuple[float, float] = (0.0, 0.0),
+    forward_axes: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """New landmarks from pixels, depth from the local ground plane (eqs 42-46).
 
@@ -115,12 +117,28 @@ def initialize(
     infinity (rho = 0, above the horizon). The covariance is ``(H^T R^-1 H + P)^-1`` (Algorithm 1) with
     ``P = diag(0, 0, 1 / sigma_rho^2)`` the depth prior the bearing alone cannot give.
 
+    ``sigma_rho = rho_sigma_frac * rho`` is the thesis's prior. Beyond the thesis, ``tilt_sigma_rad``
+    (pitch, roll) adds the uncertainty of the ground plane's tilt about its point below the camera (the
+    true ground ahead against the rover's up axis: relief, the rover rocking on its tracks). With the
+    plane through ``g`` = camera - H n, a tilt ``dn`` (orthogonal to n) changes eq 44 by
+    ``d rho = -(dn . r) / H`` (the height does not change to first order), so
+
+        sigma_rho^2 = (rho_sigma_frac rho)^2 + ((f . r)^2 sigma_pitch^2 + (l . r)^2 sigma_roll^2) / H^2
+
+    with r the unit ray, f the forward axis (``forward_axes``) and l = n x f. Relative to rho the tilt
+    term grows with the range (``sigma_pitch * range / H`` straight ahead): far landmarks no longer
+    carry a depth -- and with it a distance scale -- that the ground plane cannot know. With equal
+    sigmas ``forward_axes`` is not needed (``|r - (n . r) n|^2`` sigma^2 / H^2). (0, 0): the thesis.
+
     Parameters
     ----------
     pixels : (..., 2) float64 (u, v) [px]
     camera_positions_m, ground_normals, ground_points_m : (..., 3) float64 world ENU
     camera_rotations : (..., 3, 3) camera_optical -> world
     camera : CameraModel
+    tilt_sigma_rad : (pitch, roll) 1-sigma of the ground plane's tilt [rad], >= 0; (0, 0): the thesis
+    forward_axes : (..., 3) world ENU unit forward axis in the plane (the rover's x); needed when the two
+        tilt sigmas differ
 
     Returns
     -------
@@ -146,7 +164,25 @@ def initialize(
         rho = n_dot_r / (-r_norm * height)  # eq 44
     hits = np.isfinite(rho) & (rho > 1.0 / max_range_m) & (height > 0)
     rho = np.where(hits, rho, 0.0)
-    sigma_rho = np.where(hits, rho_sigma_frac * rho, rho_far_sigma_per_m)
+    var_rho = (rho_sigma_frac * rho) ** 2
+    sigma_pitch, sigma_roll = (float(x) for x in tilt_sigma_rad)
+    if sigma_pitch < 0 or sigma_roll < 0:
+        raise ValueError(f"tilt_sigma_rad must be >= 0, got {tilt_sigma_rad}")
+    if sigma_pitch > 0 or sigma_roll > 0:
+        r_hat = r / r_norm[..., None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_h2 = np.where(hits, 1.0 / np.where(hits, height, 1.0) ** 2, 0.0)
+        if forward_axes is None:
+            if sigma_pitch != sigma_roll:
+                raise ValueError("forward_axes are needed when the pitch and roll sigmas differ")
+            tangential2 = np.maximum(1.0 - (n_dot_r / r_norm) ** 2, 0.0)  # |r - (n . r) n|^2 for unit n
+            var_rho = var_rho + sigma_pitch**2 * tangential2 * inv_h2
+        else:
+            f = np.asarray(forward_axes, dtype=np.float64)
+            side = np.cross(n, f)
+            var_rho = var_rho + (np.sum(f * r_hat, axis=-1) ** 2 * sigma_pitch**2
+                                 + np.sum(side * r_hat, axis=-1) ** 2 * sigma_roll**2) * inv_h2
+    sigma_rho = np.where(hits, np.sqrt(var_rho), rho_far_sigma_per_m)
     landmarks = np.stack([theta, phi, rho], axis=-1)
     _, jac, _ = project(landmarks, cam, cam, rot, camera)
     # at creation the origin is the camera, so d h / d rho = 0 and the information is block diagonal:

@@ -606,10 +606,13 @@ class ParticleFilter:
         slots = free[:count]
         up = r_wb[:, :, 2]
         ground = self.positions_m - cfg.base_above_ground_m * up
+        tilt_deg = cfg.rho_tilt_sigma_deg
         lm, cov, r0 = initialize(
             features.points_px[feats][None], cam[:, None], r_wc[:, None], up[:, None], ground[:, None],
             self.camera, pixel_sigma_px=cfg.pixel_sigma_px, rho_sigma_frac=cfg.rho_sigma_frac,
             rho_far_sigma_per_m=cfg.rho_far_sigma_per_m, max_range_m=cfg.max_init_range_m,
+            tilt_sigma_rad=(float(np.radians(tilt_deg[0])), float(np.radians(tilt_deg[1]))),
+            forward_axes=r_wb[:, None, :, 0],
         )
         self.lm[:, slots] = lm
         self.lm_cov[:, slots] = cov
