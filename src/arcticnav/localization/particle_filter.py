@@ -514,9 +514,7 @@ class ParticleFilter:
             return
         lost = alive[~np.isin(self.slot_track_ids[alive], track_ids)]
         if lost.size:
-            self._archive_slots(lost, self.lm_active[:, lost])
-            self.slot_alive[lost] = False
-            self.lm_active[:, lost] = False
+            self._retire(lost)
 
     def _observe(self, features: Features, track_ids: NDArray[np.int64] | None = None) -> FloatArray:
         cfg = self.config
@@ -595,9 +593,7 @@ class ParticleFilter:
             stale = np.flatnonzero(self.slot_alive & (self.slot_last_seen < self._frame_count))
             oldest = stale[np.argsort(self.slot_last_seen[stale], kind="stable")][: len(wanted) - len(free)]
             if oldest.size:
-                self._archive_slots(oldest, self.lm_active[:, oldest])
-                self.slot_alive[oldest] = False
-                self.lm_active[:, oldest] = False
+                self._retire(oldest)
                 free = np.flatnonzero(~self.slot_alive)
         count = min(len(free), len(wanted))
         if count == 0:
@@ -682,9 +678,13 @@ class ParticleFilter:
         self.lm_active[:, alive] = now_active
         dead = ~now_active.any(axis=0)
         if dead.any():
-            self._archive_slots(alive[dead], was_active[:, dead])
-            self.slot_alive[alive[dead]] = False
-            self.lm_active[:, alive[dead]] = False
+            self._retire(alive[dead], was_active[:, dead])
+
+    def _retire(self, slots: NDArray[np.intp], was_active: NDArray[np.bool_] | None = None) -> None:
+        """Archive ``slots`` (as active in ``was_active``, default: now) and free them."""
+        self._archive_slots(slots, self.lm_active[:, slots] if was_active is None else was_active)
+        self.slot_alive[slots] = False
+        self.lm_active[:, slots] = False
 
     def _archive_slots(self, slots: NDArray[np.intp], was_active: NDArray[np.bool_]) -> None:
         """Archive the weighted-mean world estimates of dying slots (kept, or handed to the sink)."""
