@@ -442,7 +442,9 @@ def _decode_rows(blob: str) -> np.ndarray:
 def test_rows_unchanged_by_the_speed_work(name):
     # issue 3: faster HL must keep its results: identical, or within 1 px on >= 99 % of the columns
     image, kwargs = {n: (img, kw) for n, img, kw in _golden_inputs()}[name]
-    res = extract_horizon(image, **kwargs)
+    # the golden rows predate the one-row snap and the foot skip of the later round (both ground mode;
+    # tests/vision/test_horizon_regions.py checks them): compare with them off
+    res = extract_horizon(image, **kwargs, snap_px=0, foot_depth_px=0)
     golden = _decode_rows(GOLDEN_ROWS[name])
     assert not res.degraded
     assert np.mean(np.abs(res.rows - golden) <= 1.0) >= 0.99
@@ -465,7 +467,7 @@ def test_rendered_rows_unchanged_by_the_speed_work():
 
     image, truth, camera, pose = render_site_frames("plateau", "whiteout", seed=11, n_frames=1)[0]
     for mode, kwargs in (("ground", {"camera": camera, "pose": pose}), ("sky", {"sky_cues": False})):
-        res = extract_horizon(image, mode=mode, **kwargs)
+        res = extract_horizon(image, mode=mode, **kwargs, snap_px=0, foot_depth_px=0)
         golden = _decode_rows(RENDERED_GOLDEN_ROWS[mode])
         assert np.mean(np.abs(res.rows - golden) <= 1.0) >= 0.99
     assert 100 * np.mean(extract_horizon(image, camera=camera, pose=pose).mask != truth) <= 0.1  # 0.03 % before

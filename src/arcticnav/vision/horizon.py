@@ -27,7 +27,11 @@ the normalisation constant ``alpha`` of eqs 12-13 is ``1 / (sqrt(3) * (p99 - p1)
 intensity, so the colour weights adapt to the contrast of the frame (white-out included) instead of to
 the full 0-255 range; the Gaussian kernel of eq 16 is unnormalised (peak 1). With a pose in ground
 mode a second edge pass adds long, faint edges near the predicted horizon (step 2b), and the refined
-line is moved below a thin extremal line at the boundary (:func:`_line_skip`). In sky mode eqs 12-15
+line is moved below a thin extremal line at the boundary (:func:`_line_skip`). In ground mode the
+refinement also snaps each column to the nearest one-row step, and region stages then move runs of
+columns where the line is off the drivable surface's far edge: up to the lower end of uniform fog
+(:func:`fog_skip`), down past a mountain's snowy foot (:func:`foot_skip`), and to the top row where
+the traced line leaves the image (rising terrain). In sky mode eqs 12-15
 take colour and the shape of the sky into account (:func:`_sky_weights`): a blue-red chroma channel
 in the band statistics, one-sided "sky-like" tests, and the checks that the region above a candidate
 is sky and that the candidate is the lowest boundary of the sky (a cloud edge has sky below it).
@@ -58,6 +62,8 @@ __all__ = [
     "candidate_weights",
     "chroma_image",
     "extract_horizon",
+    "fog_skip",
+    "foot_skip",
     "gaussian_blur_u8",
     "mask_from_rows",
     "percentile_float",
@@ -896,7 +902,8 @@ def _dp_path(score: NDArray[np.float32], max_step: int, step_cost: float) -> NDA
 
 def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px: int, max_step: int = 2,
                 step_cost: float = 0.15, offset_cost: float = 0.3, smooth_px: float = 2.0,
-                line_px: int = 0, line_tol: float = 2.0) -> NDArray[np.float64]:
+                line_px: int = 0, line_tol: float = 2.0, snap_px: int = 0, snap_margin: float = 3.0
+                ) -> NDArray[np.float64]:
     """Snap a coarse horizon to the strongest vertical step edge in a band around it, at full resolution.
 
     Per column ``x`` and offset ``o`` in ``[-radius_px, radius_px]`` the step response at the boundary
@@ -909,7 +916,10 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     dynamic programme then finds the best path whose offset changes by at most ``max_step`` px per column
     at ``step_cost`` per px. With ``line_px > 0`` the boundary then moves down over up to ``line_px``
     rows of a thin extremal line (:func:`_line_skip`, tolerance ``line_tol``) where the ramp walk did
-    not move it.
+    not move it. With ``snap_px > 0`` each column's boundary is first moved, within ``snap_px`` rows, to
+    the largest one-row step of the unsmoothed band (of the local polarity) where that step exceeds the
+    one at the path by more than ``snap_margin`` levels (:func:`_snap_kernel`): the smoothing along the
+    line blurs the one-row staircase of a slanted edge, and the path can sit one row off on it.
     Returns refined rows (first row below the boundary), integer-valued floats.
     """
     h, w = gray.shape
@@ -937,10 +947,37 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     score -= offset_cost * (np.abs(np.arange(-radius_px, radius_px + 1, dtype=np.float32)) / radius_px)[:, None]
     path = _dp_path(np.ascontiguousarray(score, dtype=np.float32), int(max_step), float(step_cost))
     k = path + pad  # band index of the first row below the steepest step
+    if snap_px > 0:
+        k = _snap_kernel(np.ascontiguousarray(raw), k, np.sign(polarity).astype(np.float32), int(snap_px),
+                         float(snap_margin), pad, n)
+        path = k - pad
     shift = _ramp_shift(raw, k, cols, walk_px=pad - 4)
     if line_px > 0:
         shift = shift + _line_skip(raw, k, cols, max_px=line_px, tol=line_tol) * (shift == 0)
     return _clip(base + path - radius_px + shift, 0, h - 1).astype(np.float64)
+
+
+@numba.njit(cache=True)
+def _snap_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], sgn: NDArray[np.float32], radius: int,
+                 margin: float, lo: int, n: int) -> NDArray[np.int64]:
+    """Per column, move band row ``k[x]`` (first row below the boundary) by at most ``radius`` rows, within
+    band rows ``[lo, lo + n)``, to the row ``j`` with the largest one-row step ``(raw[j] - raw[j - 1]) *
+    sgn[x]``, when that step exceeds the one at ``k[x]`` by more than ``margin`` (:func:`refine_rows`)."""
+    nrow, ncol = raw.shape
+    out = k.copy()
+    for x in range(ncol):
+        kk = k[x]
+        if kk < 1 or kk >= nrow:
+            continue
+        d0 = (raw[kk, x] - raw[kk - 1, x]) * sgn[x]
+        best, arg = d0, kk
+        for j in range(max(lo, kk - radius, 1), min(lo + n, kk + radius + 1, nrow)):
+            d = (raw[j, x] - raw[j - 1, x]) * sgn[x]
+            if d > best:
+                best, arg = d, j
+        if arg != kk and best > d0 + margin:
+            out[x] = arg
+    return out
 
 
 def _line_skip(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np.int64], *, max_px: int,
@@ -985,6 +1022,182 @@ def _line_skip_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDAr
                 break
             skip[c] += 1
     return skip
+
+
+@numba.njit(cache=True)
+def _foot_kernel(gray: NDArray[np.uint8], rows: NDArray[np.int64], depth: int, plateau: int, plateau_tol: float,
+                 margin: float, min_step: float, ramp: float, dark: float) -> NDArray[np.int64]:
+    """Per column of :func:`foot_skip`: the lowest qualifying far-edge row within ``depth`` rows below
+    ``rows[x]``, or -1."""
+    h, w = gray.shape
+    out = np.full(w, -1, np.int64)
+    for x in range(w):
+        r = rows[x]
+        if r < 1 or r >= h - 2:
+            continue
+        y_end = min(r + depth + 1, h - plateau + 1)
+        m = 0.0  # the brightest row any plateau can hold: p <= m (exact early exits below)
+        for j in range(r + 2, y_end - 1 + plateau):
+            m = max(m, float(gray[j, x]))
+        if float(gray[r, x]) > m - margin:
+            continue  # the strip starts with row r, which must be darker than p - margin
+        a = 0.0  # level just above the line (mean of up to 3 rows)
+        na = 0
+        for j in range(max(r - 3, 0), r):
+            a += gray[j, x]
+            na += 1
+        a /= max(na, 1)
+        if a >= m - margin:
+            continue
+        smax, smin, ssum = float(gray[r, x]), float(gray[r, x]), float(gray[r, x])  # strip rows r..y-1
+        for y in range(r + 1, y_end):
+            if y >= r + 2 and float(gray[y, x]) - float(gray[y - 1, x]) >= min_step:
+                p = 0.0
+                for j in range(plateau):
+                    p += gray[y + j, x]
+                p /= plateau
+                ok = smax <= p - margin
+                if ok:
+                    for j in range(plateau):
+                        if abs(gray[y + j, x] - p) > plateau_tol:
+                            ok = False
+                            break
+                if ok:
+                    sm = ssum / (y - r)
+                    if a < p - margin and (smax - smin >= ramp or p - sm >= dark):
+                        out[x] = y
+            v = float(gray[y, x])
+            smax, smin, ssum = max(smax, v), min(smin, v), ssum + v
+            if smax > m - margin:
+                break  # no plateau further down can be brighter than the strip by the margin
+    return out
+
+
+@numba.njit(cache=True)
+def _fog_kernel(gray: NDArray[np.uint8], rows: NDArray[np.int64], depth: int, fog_tol: float, margin: float,
+                ground_tol: float) -> NDArray[np.int64]:
+    """Per column of :func:`fog_skip`: the first row below the nearest uniform fog above ``rows[x]``
+    (within ``depth`` rows) when the strip between them is ground-like, or -1."""
+    h, w = gray.shape
+    out = np.full(w, -1, np.int64)
+    for x in range(w):
+        r = rows[x]
+        if r < 4 or r > h - 5:
+            continue
+        g = 0.0  # ground level: the five rows from the line down
+        for j in range(r, r + 5):
+            g += gray[j, x]
+        g /= 5.0
+        y_stop = max(r - depth - 1, 2)
+        m = 0.0  # the brightest row any fog level can reach: a <= m (exact early exits)
+        for j in range(y_stop - 1, r):
+            m = max(m, float(gray[j, x]))
+        if g > m - margin:
+            continue
+        smax, smin, ssum = -1.0, 1e9, 0.0  # strip rows y0 + 1 .. r - 1
+        for y0 in range(r - 1, y_stop, -1):
+            v0, v1, v2 = float(gray[y0, x]), float(gray[y0 - 1, x]), float(gray[y0 - 2, x])
+            a = (v0 + v1 + v2) / 3.0
+            uniform = max(abs(v0 - a), abs(v1 - a), abs(v2 - a)) <= fog_tol
+            if (uniform and y0 < r - 1 and smax <= a - margin and g <= a - margin
+                    and abs(ssum / (r - 1 - y0) - g) <= ground_tol and smax - smin <= 2.0 * ground_tol):
+                out[x] = y0 + 1
+                break
+            smax, smin, ssum = max(smax, v0), min(smin, v0), ssum + v0
+            if smax > m - margin:
+                break
+    return out
+
+
+def _check_skip_input(gray: NDArray, rows: NDArray, caller: str) -> None:
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"{caller}: expected a (H, W) uint8 image, got {gray.dtype} {gray.shape}")
+    if np.shape(rows) != (gray.shape[1],):
+        raise ValueError(f"{caller}: rows must have shape ({gray.shape[1]},), got {np.shape(rows)}")
+
+
+def fog_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: int = 12, run_frac: float = 0.04,
+             fog_tol: float = 1.0, margin: float = 3.0, ground_tol: float = 6.0) -> NDArray[np.float64]:
+    """Move a ground-mode horizon that lies inside the ground below fog up to the fog's lower end.
+
+    Fog or overcast sky over the far snow is a uniform bright region (often clipped to one level) and
+    the ground begins at the first row below it that is darker by a few levels; when the refinement
+    took a shading band of the ground a few rows further down, the rows between belong to the ground
+    (they are connected to it and look like it). Per column, above the boundary ``r = rows[x]``, the
+    nearest row ``y0`` within ``depth_px`` rows is taken whose three rows ``y0 - 2 .. y0`` are uniform
+    (within ``fog_tol`` of their mean ``a``) while every row of the strip ``y0 + 1 .. r - 1`` and the
+    ground level ``g`` (mean of rows ``r .. r + 4``) are darker than ``a - margin``, the strip's mean
+    lies within ``ground_tol`` of ``g`` and its range within ``2 ground_tol`` (ground, not a
+    mountain foot or a ramp); the boundary moves to ``y0 + 1``. As in :func:`foot_skip`, only runs of
+    at least ``run_frac`` x the width of consecutive columns whose new rows change by at most 2 per
+    column are moved. ``depth_px <= 0`` returns ``rows`` unchanged.
+    """
+    _check_skip_input(gray, rows, "fog_skip")
+    h, w = gray.shape
+    if depth_px <= 0 or h < 10 or w < 1:
+        return rows
+    base = _clip(np.round(rows), 0, h - 1).astype(np.int64)
+    found = _fog_kernel(np.ascontiguousarray(gray), base, int(depth_px), float(fog_tol), float(margin),
+                        float(ground_tol))
+    return _apply_runs(base, found, max(1, int(run_frac * w)), 2).astype(np.float64)
+
+
+@numba.njit(cache=True)
+def _apply_runs(rows: NDArray[np.int64], found: NDArray[np.int64], min_run: int, max_jump: int) -> NDArray[np.int64]:
+    """``found`` where it lies in a run of at least ``min_run`` consecutive columns whose rows change by at
+    most ``max_jump`` per column, else ``rows``."""
+    w = rows.shape[0]
+    out = rows.copy()
+    x = 0
+    while x < w:
+        if found[x] < 0:
+            x += 1
+            continue
+        s0 = x
+        while x + 1 < w and found[x + 1] >= 0 and abs(found[x + 1] - found[x]) <= max_jump:
+            x += 1
+        if x - s0 + 1 >= min_run:
+            out[s0:x + 1] = found[s0:x + 1]
+        x += 1
+    return out
+
+
+def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: int = 30, run_frac: float = 0.04,
+              plateau_px: int = 5, plateau_tol: float = 5.0, margin: float = 4.0, min_step: float = 3.0,
+              ramp: float = 4.0, dark: float = 12.0) -> NDArray[np.float64]:
+    """Move a ground-mode horizon that follows the foot of a mountain down to the far edge of the ground.
+
+    Under overcast skies the drivable snow often ends against the snowy foot of distant terrain: the
+    foot is a strip below the rock, darker than the flat far snow and either brightening towards it (a
+    ramp) or clearly darker, and the far edge is a one-row step up to a uniform plateau (the far snow,
+    compressed into a few rows). The strongest edge there is the rock/foot boundary above, which eqs
+    12-13 prefer (its ``W_above`` is large, the far edge's small: the foot is nearly seed-coloured).
+    Per column, below the boundary ``r = rows[x]`` (first ground row), the *lowest* row ``y`` within
+    ``depth_px`` rows is taken for which
+
+    * ``I[y] - I[y - 1] >= min_step`` (a step up to the ground),
+    * rows ``y .. y + plateau_px - 1`` lie within ``plateau_tol`` of their mean ``p`` (a uniform plateau),
+    * every row ``r .. y - 1`` is darker than ``p - margin`` (no ground between the line and ``y``),
+    * the three rows above ``r`` are darker than ``p - margin`` too (rock or foot above the line: a
+      shadow band under a bright sky or fog is no foot), and the strip is a ramp (range ``>= ramp``)
+      or clearly darker (``p - mean >= dark``) (a uniform strip only a few levels darker is a shading
+      band of the ground itself).
+
+    Segment-level evidence: the move is made only on runs of at least ``run_frac`` x the width of
+    consecutive columns whose new rows change by at most 2 per column (a long edge, not grain).
+    Returns new rows (integer-valued floats); ``depth_px <= 0`` returns ``rows`` unchanged.
+    """
+    _check_skip_input(gray, rows, "foot_skip")
+    if plateau_px < 1:
+        raise ValueError(f"foot_skip: plateau_px must be >= 1, got {plateau_px}")
+    h, w = gray.shape
+    if depth_px <= 0 or h < plateau_px + 3 or w < 1:
+        return rows
+    base = _clip(np.round(rows), 0, h - 1).astype(np.int64)
+    found = _foot_kernel(np.ascontiguousarray(gray), base, int(depth_px), int(plateau_px), float(plateau_tol),
+                         float(margin), float(min_step), float(ramp), float(dark))
+    min_run = max(1, int(run_frac * w))
+    return _apply_runs(base, found, min_run, 2).astype(np.float64)
 
 
 #: Rows of band kept above the refinement search range: the ramp walk and its clean reference above.
@@ -1060,6 +1273,11 @@ def extract_horizon(
     long_gate: float = 0.25,
     line_skip_px: int = 2,
     line_skip_tol: float = 2.0,
+    snap_px: int = 1,
+    ground_to_top: bool = True,
+    fog_depth_px: int = 12,
+    foot_depth_px: int = 30,
+    foot_run_frac: float = 0.04,
     sky_cues: bool = True,
     sky_chroma_gain: float = 2.0,
     sky_margins: tuple[float, float] = (4.0, 4.0),
@@ -1117,6 +1335,18 @@ def extract_horizon(
     line_skip_px, line_skip_tol : ground mode: after the refinement, the boundary moves down over up to
         this many rows of a thin line at the boundary that is darker or brighter than both the
         background above and the uniform ground below (:func:`_line_skip`); 0 turns it off.
+    snap_px : ground mode: the refinement moves each column's boundary by up to this many rows to the
+        largest one-row step nearby (:func:`refine_rows`; the along-line smoothing blurs the staircase of
+        a slanted edge); 0 turns it off.
+    ground_to_top : ground mode: where the traced horizon lies above the image (rising terrain fills
+        the column), the ground reaches the top row; the refinement is not allowed to move it down.
+    fog_depth_px : ground mode: after the refinement, runs where the line lies up to this many rows
+        below the lower end of uniform fog, with ground-like rows between, are moved up to the fog's
+        end (:func:`fog_skip`); 0 turns it off.
+    foot_depth_px, foot_run_frac : ground mode: after that, runs of at least ``foot_run_frac`` x the
+        width where the line follows a mountain foot are moved down, by up to ``foot_depth_px`` rows,
+        to the far edge of the ground below it (:func:`foot_skip`; ``foot_run_frac`` is also the
+        minimum run of :func:`fog_skip`); 0 turns it off.
     sky_cues : sky mode only (docs/roi.md "Web skyline", :func:`_sky_weights`): colour in eqs 12-13,
         one-sided sky-like tests in eqs 14-15, and the checks that the region above the line is sky
         and that the line is the lowest boundary of the sky. False: the plain eqs 12-15 of ground mode.
@@ -1257,11 +1487,21 @@ def extract_horizon(
         if sky:
             rows_work = h - rows_work
         rows = np.interp(np.arange(w_full), cols_work, rows_work) / sy
+        above_image = rows <= 0.0  # the traced horizon leaves the image at the top there
         if refine_px is None:
             refine_px = int(np.ceil(2.5 / min(sx, sy))) + 2
         if refine_px > 0:
             rows = refine_rows(gray_full, _clip(rows, 0.0, h_full - 1.0), radius_px=refine_px,
-                               line_px=line_skip_px if not sky else 0, line_tol=line_skip_tol)
+                               line_px=line_skip_px if not sky else 0, line_tol=line_skip_tol,
+                               snap_px=snap_px if not sky else 0)
+        if not sky and ground_to_top:
+            rows = np.where(above_image, 0.0, rows)  # no boundary in view: the refinement has none to snap to
+        if not sky and fog_depth_px > 0:
+            rows = fog_skip(gray_full, _clip(rows, 0.0, h_full - 1.0), depth_px=fog_depth_px,
+                            run_frac=foot_run_frac)
+        if not sky and foot_depth_px > 0:
+            rows = foot_skip(gray_full, _clip(rows, 0.0, h_full - 1.0), depth_px=foot_depth_px,
+                             run_frac=foot_run_frac)
         degraded = False
     else:
         pieces = []
