@@ -182,9 +182,70 @@ def test_ground_to_top_keeps_a_wall_that_fills_the_view():
     assert np.mean(np.abs(on.rows[:180] - truth) <= 1.0) >= 0.9
 
 
+def test_foot_skip_bridges_stray_columns():
+    # sensor noise knocks single columns out of the foot tests; every 8th column here has a ground-level
+    # row in the strip, which splits the edge into runs of 7 < 8 columns (4 % of 200): without bridging
+    # nothing moves, with it (running median over 2 gap_px + 1 columns) the whole edge does
+    ramp = list(np.linspace(150.0, 195.0, 12))
+    rows = np.full(200, 40.0)
+    img = _strip_image(80.0, ramp, 210.0)
+    img[45, 3::8] = 210
+    np.testing.assert_array_equal(foot_skip(img, rows, gap_px=0), rows)
+    assert np.mean(foot_skip(img, rows) == 52.0) >= 0.99
+    # a stray row two columns wide is bridged too, three are not (a real gap in the edge)
+    img = _strip_image(80.0, ramp, 210.0)
+    img[45, 3::8] = img[45, 4::8] = 210
+    assert np.mean(foot_skip(img, rows) == 52.0) >= 0.99
+    img[45, 5::8] = 210
+    np.testing.assert_array_equal(foot_skip(img, rows), rows)
+
+
+def test_run_median_matches_its_reference():
+    from arcticnav.vision.horizon import _median_filter_1d
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5, 64):
+        for half in (1, 2, 3):
+            v = rng.integers(-1, 9, n).astype(np.int64)
+            ref = [np.median(v[x - r:x + r + 1]) for x in range(n) for r in [min(half, x, n - 1 - x)]]
+            np.testing.assert_array_equal(_median_filter_1d(v, half), ref)
+
+
+def test_fog_skip_bridges_stray_columns():
+    rows = np.full(200, 50.0)
+    img = _strip_image(219.0, [205.0] * 10, 205.0)
+    img[:40, 3::8] = np.arange(40)[:, None] % 7 * 3 + 150  # a textured band above in every 8th column
+    np.testing.assert_array_equal(fog_skip(img, rows, gap_px=0), rows)
+    assert np.mean(fog_skip(img, rows) == 40.0) >= 0.99
+
+
+@pytest.mark.parametrize("h,w", [(1, 1), (3, 12), (10, 1), (10, 10), (12, 7), (4, 40)])
+@pytest.mark.parametrize("level", [0, 255, None])
+def test_ground_stages_on_tiny_and_flat_frames(h, w, level):
+    # index bounds of the kernels: tiny frames, all-black / all-white / random, rows at 0 and H - 1
+    rng = np.random.default_rng(h * 100 + w)
+    g = rng.integers(0, 256, (h, w)).astype(np.uint8) if level is None else np.full((h, w), level, np.uint8)
+    for rows in (np.zeros(w), np.full(w, h - 1.0), rng.uniform(0.0, h - 1.0, w)):
+        for fn in (fog_skip, foot_skip):
+            out = fn(g, rows)
+            assert out.shape == (w,) and np.all((out >= 0) & (out <= h - 1))
+            if level is not None:
+                # nothing to find on a flat frame (frames too small for a stage return the rows as given)
+                assert np.array_equal(out, np.round(rows)) or np.array_equal(out, rows)
+    res = extract_horizon(np.repeat(g[..., None], 3, axis=2), mode="ground")
+    assert res.rows.shape == (w,) and res.mask.shape == (h, w)
+    assert np.all((res.rows >= 0) & (res.rows <= h))
+
+
 def test_skips_reject_bad_input():
     img = _strip_image(80.0, [170.0] * 4, 210.0)
     for fn in (fog_skip, foot_skip):
+        rows = np.full(img.shape[1], 40.0)
+        rows[7] = np.nan  # was cast to int64's minimum and returned as -9.2e18
+        with pytest.raises(ValueError):
+            fn(img, rows)
+        with pytest.raises(ValueError):
+            fn(img, np.zeros(img.shape[1]), gap_px=-1)
         with pytest.raises(ValueError):
             fn(img.astype(np.float32), np.zeros(img.shape[1]))
         with pytest.raises(ValueError):

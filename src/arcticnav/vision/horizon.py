@@ -1114,10 +1114,13 @@ def _check_skip_input(gray: NDArray, rows: NDArray, caller: str) -> None:
         raise ValueError(f"{caller}: expected a (H, W) uint8 image, got {gray.dtype} {gray.shape}")
     if np.shape(rows) != (gray.shape[1],):
         raise ValueError(f"{caller}: rows must have shape ({gray.shape[1]},), got {np.shape(rows)}")
+    if not np.isfinite(rows).all():  # a NaN row would be cast to int64's minimum and returned as such
+        raise ValueError(f"{caller}: rows must be finite")
 
 
 def fog_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: int = 12, run_frac: float = 0.04,
-             fog_tol: float = 1.0, margin: float = 3.0, ground_tol: float = 6.0) -> NDArray[np.float64]:
+             fog_tol: float = 1.0, margin: float = 3.0, ground_tol: float = 6.0, gap_px: int = 2
+             ) -> NDArray[np.float64]:
     """Move a ground-mode horizon that lies inside the ground below fog up to the fog's lower end.
 
     Fog or overcast sky over the far snow is a uniform bright region (often clipped to one level) and
@@ -1130,24 +1133,52 @@ def fog_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: in
     lies within ``ground_tol`` of ``g`` and its range within ``2 ground_tol`` (ground, not a
     mountain foot or a ramp); the boundary moves to ``y0 + 1``. As in :func:`foot_skip`, only runs of
     at least ``run_frac`` x the width of consecutive columns whose new rows change by at most 2 per
-    column are moved. ``depth_px <= 0`` returns ``rows`` unchanged.
+    column are moved, after bridging up to ``gap_px`` stray columns (:func:`_apply_runs`).
+    ``depth_px <= 0`` returns ``rows`` unchanged.
     """
     _check_skip_input(gray, rows, "fog_skip")
+    if gap_px < 0:
+        raise ValueError(f"fog_skip: gap_px must be >= 0, got {gap_px}")
     h, w = gray.shape
     if depth_px <= 0 or h < 10 or w < 1:
         return rows
     base = _clip(np.round(rows), 0, h - 1).astype(np.int64)
     found = _fog_kernel(np.ascontiguousarray(gray), base, int(depth_px), float(fog_tol), float(margin),
                         float(ground_tol))
-    return _apply_runs(base, found, max(1, int(run_frac * w)), 2).astype(np.float64)
+    return _apply_runs(base, found, max(1, int(run_frac * w)), 2, int(gap_px)).astype(np.float64)
 
 
 @numba.njit(cache=True)
-def _apply_runs(rows: NDArray[np.int64], found: NDArray[np.int64], min_run: int, max_jump: int) -> NDArray[np.int64]:
+def _median_filter_1d(v: NDArray[np.int64], half: int) -> NDArray[np.int64]:
+    """Running median over ``2 half + 1`` neighbouring entries (the window shrinks symmetrically at the
+    ends, so ``v[0]`` and ``v[-1]`` are kept): removes runs of up to ``half`` outliers, keeps steps."""
+    w = v.shape[0]
+    out = v.copy()
+    buf = np.empty(2 * half + 1, np.int64)
+    for x in range(w):
+        r = min(half, x, w - 1 - x)
+        for j in range(2 * r + 1):  # insertion sort into buf (no allocation per column)
+            val = v[x - r + j]
+            i = j
+            while i > 0 and buf[i - 1] > val:
+                buf[i] = buf[i - 1]
+                i -= 1
+            buf[i] = val
+        out[x] = buf[r]
+    return out
+
+
+@numba.njit(cache=True)
+def _apply_runs(rows: NDArray[np.int64], found: NDArray[np.int64], min_run: int, max_jump: int,
+                gap: int = 0) -> NDArray[np.int64]:
     """``found`` where it lies in a run of at least ``min_run`` consecutive columns whose rows change by at
-    most ``max_jump`` per column, else ``rows``."""
+    most ``max_jump`` per column, else ``rows``. With ``gap > 0``, ``found`` (-1: nothing found) is first
+    median-filtered over ``2 gap + 1`` columns, so a run is not broken by up to ``gap`` columns that
+    sensor noise pushed off it or out of the kernel's tests."""
     w = rows.shape[0]
     out = rows.copy()
+    if gap > 0 and w > 2 and found.max() >= 0:  # (nothing found, the common case: nothing to filter)
+        found = _median_filter_1d(found, gap)
     x = 0
     while x < w:
         if found[x] < 0:
@@ -1164,7 +1195,7 @@ def _apply_runs(rows: NDArray[np.int64], found: NDArray[np.int64], min_run: int,
 
 def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: int = 30, run_frac: float = 0.04,
               plateau_px: int = 5, plateau_tol: float = 5.0, margin: float = 4.0, min_step: float = 3.0,
-              ramp: float = 4.0, dark: float = 12.0) -> NDArray[np.float64]:
+              ramp: float = 4.0, dark: float = 12.0, gap_px: int = 2) -> NDArray[np.float64]:
     """Move a ground-mode horizon that follows the foot of a mountain down to the far edge of the ground.
 
     Under overcast skies the drivable snow often ends against the snowy foot of distant terrain: the
@@ -1184,12 +1215,16 @@ def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: i
       band of the ground itself).
 
     Segment-level evidence: the move is made only on runs of at least ``run_frac`` x the width of
-    consecutive columns whose new rows change by at most 2 per column (a long edge, not grain).
+    consecutive columns whose new rows change by at most 2 per column (a long edge, not grain); up to
+    ``gap_px`` stray columns in a run (sensor noise knocks single columns out of the tests or onto
+    another row) are bridged by a running median of the found rows (:func:`_apply_runs`).
     Returns new rows (integer-valued floats); ``depth_px <= 0`` returns ``rows`` unchanged.
     """
     _check_skip_input(gray, rows, "foot_skip")
     if plateau_px < 1:
         raise ValueError(f"foot_skip: plateau_px must be >= 1, got {plateau_px}")
+    if gap_px < 0:
+        raise ValueError(f"foot_skip: gap_px must be >= 0, got {gap_px}")
     h, w = gray.shape
     if depth_px <= 0 or h < plateau_px + 3 or w < 1:
         return rows
@@ -1197,7 +1232,7 @@ def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: i
     found = _foot_kernel(np.ascontiguousarray(gray), base, int(depth_px), int(plateau_px), float(plateau_tol),
                          float(margin), float(min_step), float(ramp), float(dark))
     min_run = max(1, int(run_frac * w))
-    return _apply_runs(base, found, min_run, 2).astype(np.float64)
+    return _apply_runs(base, found, min_run, 2, int(gap_px)).astype(np.float64)
 
 
 #: Rows of band kept above the refinement search range: the ramp walk and its clean reference above.
@@ -1278,6 +1313,7 @@ def extract_horizon(
     fog_depth_px: int = 12,
     foot_depth_px: int = 30,
     foot_run_frac: float = 0.04,
+    skip_gap_px: int = 2,
     sky_cues: bool = True,
     sky_chroma_gain: float = 2.0,
     sky_margins: tuple[float, float] = (4.0, 4.0),
@@ -1347,6 +1383,9 @@ def extract_horizon(
         width where the line follows a mountain foot are moved down, by up to ``foot_depth_px`` rows,
         to the far edge of the ground below it (:func:`foot_skip`; ``foot_run_frac`` is also the
         minimum run of :func:`fog_skip`); 0 turns it off.
+    skip_gap_px : ground mode: runs of the fog and foot skips bridge up to this many stray columns
+        (sensor noise knocks single columns out of their per-column tests; docs/roi.md "Third round:
+        robustness to camera effects"); 0: the third round's unbridged runs.
     sky_cues : sky mode only (docs/roi.md "Web skyline", :func:`_sky_weights`): colour in eqs 12-13,
         one-sided sky-like tests in eqs 14-15, and the checks that the region above the line is sky
         and that the line is the lowest boundary of the sky. False: the plain eqs 12-15 of ground mode.
@@ -1498,10 +1537,10 @@ def extract_horizon(
             rows = np.where(above_image, 0.0, rows)  # no boundary in view: the refinement has none to snap to
         if not sky and fog_depth_px > 0:
             rows = fog_skip(gray_full, _clip(rows, 0.0, h_full - 1.0), depth_px=fog_depth_px,
-                            run_frac=foot_run_frac)
+                            run_frac=foot_run_frac, gap_px=skip_gap_px)
         if not sky and foot_depth_px > 0:
             rows = foot_skip(gray_full, _clip(rows, 0.0, h_full - 1.0), depth_px=foot_depth_px,
-                             run_frac=foot_run_frac)
+                             run_frac=foot_run_frac, gap_px=skip_gap_px)
         degraded = False
     else:
         pieces = []
