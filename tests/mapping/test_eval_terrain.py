@@ -267,3 +267,28 @@ def test_fit_lengthscale_floor_is_what_the_map_basis_resolves(regional_l):
     assert basis(l_min).size <= cfg.max_basis
     with pytest.raises(ValueError, match="basis functions"):
         basis(0.9 * l_min)
+
+
+def test_attitude_model_slopes_carry_the_path_design_and_the_white_share():
+    from arcticnav.eval.terrain import TerrainEvalConfig, _attitude_bias
+
+    sp = SlopeSynthesis(samples_per_m=20.0)
+    obs = synthesise_observations(_Plane(), s_path(BOUNDS), BOUNDS, np.random.default_rng(5), slopes=sp)
+    assert obs.slope_path_m is not None
+    assert np.allclose(obs.slope_path_m / obs.slope_path_m.max(), obs.slope_path_frac / obs.slope_path_frac.max())
+    diag = obs.slopes(0.5)
+    model = obs.slopes(0.5, attitude_model=True)
+    assert diag.path_weights is None and model.path_weights is not None
+    assert np.array_equal(diag.xy, model.xy) and np.allclose(diag.dzdxy, model.dzdxy)
+    # the model's nodes keep the white share only: var (1 - rho) / n instead of var (rho + (1 - rho) / n)
+    # (diag / model = (rho n + 1 - rho) / (1 - rho), n the node's sample count)
+    rho = sp.error_correlation
+    n = ((diag.var / model.var) * (1.0 - rho) - 1.0 + rho) / rho
+    assert np.all(n > 0.999) and np.allclose(n, np.round(n), atol=1e-6)
+    assert model.path_knots_m[-1] <= 0.5 * 540.0 + 5.0 + 1e-6
+    assert np.allclose(model.path_weights.sum(1), 1.0)
+    cfg = TerrainEvalConfig(attitude_bias_model=True)
+    bias = _attitude_bias(cfg, model)
+    assert bias.sigma == pytest.approx(np.tan(np.radians(1.0))) and bias.corr_m == 20.0
+    assert _attitude_bias(cfg, diag) is None
+    assert _attitude_bias(TerrainEvalConfig(attitude_bias_model=False), model) is None

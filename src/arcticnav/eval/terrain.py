@@ -11,8 +11,10 @@ on the 549 m switchback run; the camera-slope projection's range and the filter'
   (about 5,000 landmarks 20-100 m out, metre-level accuracy) is :meth:`LandmarkSynthesis.thesis_density`;
 * slopes: world-frame ``(dz/dx, dz/dy)`` samples of ground 1.5-15 m ahead within the camera's field of
   view, with 2.3 deg angle noise plus the rover's attitude error (1 deg, correlated over 20 m of path),
-  averaged on a 5 m grid within 2.5 m of each node (:func:`arcticnav.mapping.observations.grid_slopes`,
-  with the attitude share of the error not averaging down within a node).
+  averaged on a 5 m grid within 2.5 m of each node (:func:`arcticnav.mapping.observations.grid_slopes`).
+  The map with slopes models the attitude share as a Gauss-Markov bias along the travelled distance,
+  marginalised by the GP (``TerrainEvalConfig.attitude_bias_model``, round 7; the nodes then keep the
+  white share only); without it, as a node-level correlation that does not average down within a node.
 
 The GP's kernel is a short SE term plus, by default, a regional SE term whose length scale and prior
 come from terrain other than the mapped site (:func:`regional_prior`). The hyperparameters are a
@@ -39,7 +41,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.mapping.gp import ElevationObs, SlopeObs, SquaredExponential, TerrainGP
+from arcticnav.mapping.gp import AttitudeBias, ElevationObs, SlopeObs, SquaredExponential, TerrainGP
 from arcticnav.mapping.observations import LandmarkSelection, grid_slopes, landmark_elevations
 
 FloatArray = NDArray[np.float64]
@@ -169,6 +171,14 @@ class SlopeSynthesis:
         a, s = math.radians(self.attitude_sigma_deg) ** 2, math.radians(self.sigma_deg) ** 2
         return a / (a + s)
 
+    def attitude_bias(self) -> AttitudeBias | None:
+        """The map's model of the attitude error (:class:`arcticnav.mapping.gp.AttitudeBias`): these are the
+        stack's measured roll/pitch statistics (1 deg = tan 0.0175 per axis, over 20 m of path), not the
+        site's truth. None without an attitude error."""
+        if self.attitude_sigma_deg <= 0:
+            return None
+        return AttitudeBias(math.tan(math.radians(self.attitude_sigma_deg)), self.attitude_corr_m)
+
 
 @dataclass(frozen=True)
 class SyntheticObservations:
@@ -184,6 +194,8 @@ class SyntheticObservations:
     slope_path_frac: FloatArray  # (K,)
     #: share of the slope error variance that the samples of one node have in common (attitude)
     slope_error_correlation: float = 0.0
+    #: travelled distance when each slope sample was taken [m] (the odometry's; here the path's own length)
+    slope_path_m: FloatArray | None = None
 
     def elevations(self, frac: float = 1.0, selection: LandmarkSelection = LandmarkSelection()) -> ElevationObs:
         """Eq 63 elevation observations from the landmarks seen up to path fraction ``frac``."""
@@ -191,9 +203,22 @@ class SyntheticObservations:
         return landmark_elevations(self.landmark_mean_m[m], self.landmark_cov_m2[m],
                                    self.landmark_init_range_m[m], selection=selection)
 
-    def slopes(self, frac: float = 1.0, *, spacing_m: float = 5.0, radius_m: float = 2.5) -> SlopeObs:
-        """Grid-averaged slope observations from the samples made up to path fraction ``frac``."""
+    def slopes(self, frac: float = 1.0, *, spacing_m: float = 5.0, radius_m: float = 2.5,
+               attitude_model: bool = False, knot_spacing_m: float = 5.0) -> SlopeObs:
+        """Grid-averaged slope observations from the samples made up to path fraction ``frac``.
+
+        ``attitude_model``: for a map with the along-path attitude bias (:class:`AttitudeBias`): the nodes
+        carry the bias design (``grid_slopes(..., path_m=)``) and the white part of the variance only
+        (``var (1 - rho)``, ``rho = 0``); otherwise the attitude share is a node-level correlation ``rho``.
+        """
         m = self.slope_path_frac <= frac
+        if attitude_model:
+            if self.slope_path_m is None:
+                raise ValueError("attitude_model needs the samples' path distances (slope_path_m)")
+            white = self.slope_var[m] * (1.0 - self.slope_error_correlation)
+            return grid_slopes(self.slope_xy_m[m], self.slope_dzdxy[m], white, spacing_m=spacing_m,
+                               radius_m=radius_m, error_correlation=0.0, path_m=self.slope_path_m[m],
+                               knot_spacing_m=knot_spacing_m)
         return grid_slopes(self.slope_xy_m[m], self.slope_dzdxy[m], self.slope_var[m],
                            spacing_m=spacing_m, radius_m=radius_m, error_correlation=self.slope_error_correlation)
 
@@ -344,6 +369,7 @@ def synthesise_observations(
         slope_var=sig**2,
         slope_path_frac=ti / total,
         slope_error_correlation=sp.error_correlation,
+        slope_path_m=ti,
     )
 
 
@@ -420,6 +446,13 @@ class TerrainEvalConfig:
     #: within a factor ~2 at best); False (default): the mode. Measured on Hintereisferner (6 m grid): the
     #: GP/trimesh hull ratio 0.98 -> 1.15 and the tightest coverage 0.78 -> 0.82, so not adopted
     variance_posterior_mean: bool = False
+    #: round 7: the map with slopes models the rover's attitude error as a Gauss-Markov bias along the
+    #: travelled distance (``TerrainGP.attitude_bias``, knots every ``attitude_knot_spacing_m`` of path), with
+    #: ``slopes``' attitude sigma and correlation length as the model's values (the stack's measured
+    #: roll/pitch statistics); the nodes then carry the white share of the error only. False: the diagonal
+    #: node noise ``var (rho + (1 - rho) / n)`` (rounds 1-6)
+    attitude_bias_model: bool = True
+    attitude_knot_spacing_m: float = 5.0
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     #: 1-sigma <= 5 m as in the thesis; no initial-range test: the SLAM archive at 0.07 landmarks per metre has
@@ -603,6 +636,13 @@ def _min_lengthscale(cfg: TerrainEvalConfig, bounds, regional: dict | None) -> f
     return 1.02 * l_min
 
 
+def _attitude_bias(cfg: TerrainEvalConfig, slopes: SlopeObs | None) -> AttitudeBias | None:
+    """The map's attitude-bias model: with ``cfg.attitude_bias_model`` and slopes that carry a path design."""
+    if not cfg.attitude_bias_model or slopes is None or slopes.path_weights is None:
+        return None
+    return cfg.slopes.attitude_bias()
+
+
 def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None,
             regional: dict | None = None, regional_variance_m2: float | None = None) -> tuple[TerrainGP, float]:
     """Fit the hyperparameters (MAP or eq 75) and build the map; ``regional_variance_m2`` holds the regional
@@ -625,10 +665,12 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
         if cfg.regional_gradient_prior and cfg.mean == "plane" and prior_std is not None:
             prior_std, centre = (prior_std[0], regional.get("gradient_std", regional["gradient_rms"])), (0.0, 0.0)
 
+    bias = _attitude_bias(cfg, slopes)
+
     def build(kernel, se: float, sd: float) -> TerrainGP:
         return TerrainGP(kernel, mean=cfg.mean, solver=cfg.solver, domain=bounds, elevation_noise_scale=se,
                          slope_noise_scale=sd, max_basis=cfg.max_basis, mean_prior_std=prior_std,
-                         mean_prior_gradient=centre).fit(elevations=elev, slopes=slopes)
+                         mean_prior_gradient=centre, attitude_bias=bias).fit(elevations=elev, slopes=slopes)
 
     if cfg.optimize:
         marginal = cfg.fit_marginalises_plane and prior_std is not None and cfg.mean != "zero"
@@ -645,7 +687,8 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
                                       fixed_lengthscales=fixed_l, fixed_variances=fixed_v,
                                       hyperprior=hyperprior, max_iter=cfg.fit_max_iter,
                                       lengthscale_bounds_m=(_min_lengthscale(cfg, bounds, regional), 5000.0),
-                                      laplace=cfg.variance_posterior_mean and k == refits)
+                                      laplace=cfg.variance_posterior_mean and k == refits,
+                                      attitude_bias=bias)
             kernel, se, sd = res.kernel, res.elevation_noise_scale, max(res.slope_noise_scale,
                                                                          cfg.min_slope_noise_scale)
             if res.log_std is not None:
@@ -706,7 +749,8 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                                      tilt_statistic=cfg.gradient_prior_statistic), "source": source}
     for frac in cfg.fractions:
         elev = obs.elevations(frac, cfg.selection)
-        slopes = obs.slopes(frac)
+        slopes = obs.slopes(frac, attitude_model=cfg.attitude_bias_model and cfg.slopes.attitude_sigma_deg > 0,
+                            knot_spacing_m=cfg.attitude_knot_spacing_m)
         mesh = TriMesh.from_observations(elev)
         hull_mask = mesh.contains(cells).reshape(truth.shape)
         tri = mesh.predict_grid(bounds, cfg.resolution_m)
@@ -738,6 +782,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                 "kernel": _kernel_summary(gp.kernel_),
                 "elevation_noise_scale": gp.elevation_noise_scale_, "slope_noise_scale": gp.slope_noise_scale_,
                 "lml": gp.log_marginal_likelihood(), "fit_s": secs,
+                "attitude_bias": None if gp.attitude_bias is None else asdict(gp.attitude_bias),
             }
         rows.append(row)
         maps[frac] = {"trimesh": tri, "gp_l": g_l, "gp_ls": g_ls, "hull": mesh.hull(), "hull_mask": hull_mask}

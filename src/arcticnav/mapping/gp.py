@@ -41,7 +41,7 @@ Core code: no file I/O, no plotting, no global state; inputs are never modified.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -64,6 +64,7 @@ __all__ = [
     "SumKernel",
     "ElevationObs",
     "SlopeObs",
+    "AttitudeBias",
     "GridPrediction",
     "TerrainGP",
     "HilbertBasis",
@@ -389,6 +390,15 @@ class SlopeObs:
         Unit vectors u (world x, y).
     value : (M,) array_like, optional
         ``u . grad z`` [m/m].
+    path_knots_m : (K,) array_like, optional
+        Knots of the rover's attitude bias along its travelled (odometry) distance s [m], strictly
+        increasing (:func:`arcticnav.mapping.observations.grid_slopes` with ``path_m=``).
+    path_weights : (M, K) array_like, optional
+        Per observation, the weights of the bias knots in its error: the error of observation i is
+        ``white_i + u_i . sum_k W[i, k] b(s_k)`` with ``b`` the 2-D attitude bias (world x, y) and ``u`` its
+        direction (``dzdxy``: ``(1, 0)`` for dz/dx, ``(0, 1)`` for dz/dy). A node that averages samples takes
+        the mean of their linear-interpolation ("hat") weights. Given with ``path_knots_m`` or not at all;
+        used by :class:`TerrainGP` only with ``attitude_bias=`` (:class:`AttitudeBias`).
     """
 
     xy: FloatArray
@@ -396,6 +406,8 @@ class SlopeObs:
     var: FloatArray | float = 0.04**2
     direction: FloatArray | None = None
     value: FloatArray | None = None
+    path_knots_m: FloatArray | None = None
+    path_weights: FloatArray | None = None
 
     def __post_init__(self) -> None:
         xy = _as_xy("SlopeObs", self.xy)
@@ -421,6 +433,19 @@ class SlopeObs:
             object.__setattr__(self, "direction", u)
             object.__setattr__(self, "value", _as_values("SlopeObs.value", self.value, (n,)))
             object.__setattr__(self, "var", _as_variance("SlopeObs.var", self.var, (n,)))
+        if (self.path_knots_m is None) != (self.path_weights is None):
+            raise ValueError("SlopeObs: path_knots_m= and path_weights= go together (the attitude-bias design)")
+        if self.path_knots_m is not None:
+            knots = np.array(self.path_knots_m, dtype=np.float64, copy=True)
+            if knots.ndim != 1 or knots.size < 2:
+                raise ValueError(f"SlopeObs.path_knots_m must have shape (K,) with K >= 2, got {knots.shape}")
+            if not np.all(np.isfinite(knots)) or np.any(np.diff(knots) <= 0):
+                raise ValueError("SlopeObs.path_knots_m must be finite and strictly increasing [m]")
+            wts = _as_values("SlopeObs.path_weights", self.path_weights, (n, knots.size))
+            if np.any(wts < 0):
+                raise ValueError("SlopeObs.path_weights must be >= 0 (interpolation weights)")
+            object.__setattr__(self, "path_knots_m", knots)
+            object.__setattr__(self, "path_weights", wts)
 
     def __len__(self) -> int:
         return self.xy.shape[0]
@@ -442,14 +467,83 @@ class SlopeObs:
         assert self.direction is not None and self.value is not None
         return self.xy.copy(), self.direction.copy(), self.value.copy(), np.asarray(self.var).copy()
 
-    def subset(self, mask: ArrayLike) -> SlopeObs:
-        """The observations selected by a boolean mask or index array."""
-        m = np.asarray(mask)
+    def path_weight_rows(self) -> FloatArray | None:
+        """The bias-knot weights of the rows of :meth:`rows` (R, K), or None without a path design."""
+        if self.path_weights is None:
+            return None
         if self.dzdxy is not None:
-            return SlopeObs(self.xy[m], self.dzdxy[m], np.asarray(self.var)[m])
+            return np.concatenate([self.path_weights, self.path_weights])
+        return self.path_weights.copy()
+
+    def subset(self, mask: ArrayLike) -> SlopeObs:
+        """The observations selected by a boolean mask or index array (the bias knots are kept)."""
+        m = np.asarray(mask)
+        path = {} if self.path_weights is None else {"path_knots_m": self.path_knots_m,
+                                                      "path_weights": self.path_weights[m]}
+        if self.dzdxy is not None:
+            return SlopeObs(self.xy[m], self.dzdxy[m], np.asarray(self.var)[m], **path)
         assert self.direction is not None and self.value is not None
         return SlopeObs(self.xy[m], var=np.asarray(self.var)[m], direction=self.direction[m],
-                        value=self.value[m])
+                        value=self.value[m], **path)
+
+
+@dataclass(frozen=True)
+class AttitudeBias:
+    """The rover's attitude error in world-frame slope observations: a 2-D Gauss-Markov process of path.
+
+    Every world-frame slope inherits the tilt of the rover at the instant it was measured, shared by all
+    samples of that instant and correlated along the travelled distance s (odometry, known to the stack).
+    Per world axis, independently, ``b(s)`` is an Ornstein-Uhlenbeck process with
+    ``cov(b(s), b(s')) = sigma^2 exp(-|s - s'| / corr_m)``; a slope row along u carries ``u . b``. The map
+    represents b by its values at knots along the path (:attr:`SlopeObs.path_knots_m`), with the exact
+    discrete OU prior there, interpolated linearly in between (:attr:`SlopeObs.path_weights`), and
+    marginalises them: the bias is noise, correlated across the nodes of one stretch of path, and never part
+    of the predicted terrain.
+
+    Parameters
+    ----------
+    sigma : float
+        Per-axis std of the bias, as a tan value [m/m] (1 deg = 0.0175), > 0.
+    corr_m : float
+        Correlation length along the path [m], > 0.
+    """
+
+    sigma: float
+    corr_m: float
+
+    def __post_init__(self) -> None:
+        for name in ("sigma", "corr_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"AttitudeBias.{name} must be a finite number > 0, got {v!r}")
+        object.__setattr__(self, "sigma", float(self.sigma))
+        object.__setattr__(self, "corr_m", float(self.corr_m))
+
+    def covariance(self, knots_m: ArrayLike) -> FloatArray:
+        """Prior covariance of one axis's bias at the knots, ``sigma^2 exp(-|s_i - s_j| / corr_m)``: (K, K)."""
+        s = np.asarray(knots_m, dtype=np.float64).reshape(-1)
+        return self.sigma**2 * np.exp(-np.abs(s[:, None] - s[None, :]) / self.corr_m)
+
+
+def _bias_columns(design: _Design, bias: AttitudeBias | None) -> FloatArray | None:
+    """Whitened attitude-bias columns of the observation rows: ``G L`` (n, 2K), or None.
+
+    ``G`` maps the knot values ``(b_x(s_1..K), b_y(s_1..K))`` to the rows (elevation rows 0, a slope row
+    along u: ``u_x w`` and ``u_y w`` with w its knot weights) and ``L L^T`` is one axis's OU covariance at
+    the knots, so the columns carry unit prior variance and add ``G Sigma_c G^T`` to the covariance.
+    """
+    if bias is None or design.n_d == 0:
+        return None
+    if design.w_d is None or design.knots is None:
+        raise ValueError("attitude_bias needs slope observations with a path design (SlopeObs.path_knots_m and "
+                         "path_weights, e.g. from grid_slopes(..., path_m=...))")
+    chol = np.linalg.cholesky(bias.covariance(design.knots))
+    wl = design.w_d @ chol  # (Nd, K)
+    k = design.knots.size
+    cols = np.zeros((design.n, 2 * k))
+    cols[design.n_e:, :k] = design.u_d[:, 0:1] * wl
+    cols[design.n_e:, k:] = design.u_d[:, 1:2] * wl
+    return cols
 
 
 @dataclass(frozen=True)
@@ -466,6 +560,8 @@ class _Design:
     u_d: FloatArray  # (Nd, 2)
     v_d: FloatArray  # (Nd,)
     var_d: FloatArray  # (Nd,)
+    w_d: FloatArray | None = None  # (Nd, K) attitude-bias knot weights of the slope rows
+    knots: FloatArray | None = None  # (K,) their knots along the path [m]
 
     @property
     def n_e(self) -> int:
@@ -496,11 +592,13 @@ def _design(elevations: ElevationObs | None, slopes: SlopeObs | None) -> _Design
         xy_e, z_e, var_e = np.zeros((0, 2)), np.zeros(0), np.zeros(0)
     else:
         xy_e, z_e, var_e = elevations.xy, elevations.z, np.asarray(elevations.var)
+    w_d = knots = None
     if slopes is None:
         xy_d, u_d, v_d, var_d = np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0), np.zeros(0)
     else:
         xy_d, u_d, v_d, var_d = slopes.rows()
-    return _Design(xy_e, z_e, var_e, xy_d, u_d, v_d, var_d)
+        w_d, knots = slopes.path_weight_rows(), slopes.path_knots_m
+    return _Design(xy_e, z_e, var_e, xy_d, u_d, v_d, var_d, w_d, knots)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -546,10 +644,44 @@ class _MeanPrior:
     """
 
     var: FloatArray  # (p,) [m^2, (m/m)^2, (m/m)^2]
+    #: the last ``n_bias`` coefficients are the whitened attitude-bias knots (:func:`_bias_columns`, prior
+    #: variance 1): zero at every prediction (the bias is noise, not terrain)
+    n_bias: int = 0
 
     @property
     def n(self) -> int:
         return int(self.var.size)
+
+    @property
+    def n_mean(self) -> int:
+        """Number of mean-surface coefficients (the first ones)."""
+        return self.n - self.n_bias
+
+
+def _with_bias(prior: _MeanPrior, h_obs: FloatArray, bias_cols: FloatArray | None
+               ) -> tuple[_MeanPrior, FloatArray]:
+    """Append the attitude-bias columns (unit prior variance) to the marginalised coefficients."""
+    if bias_cols is None:
+        return prior, h_obs
+    return (_MeanPrior(np.concatenate([prior.var, np.ones(bias_cols.shape[1])]), bias_cols.shape[1]),
+            np.concatenate([h_obs, bias_cols], axis=1))
+
+
+def _query_basis(mean: _Mean, prior: _MeanPrior, xy: FloatArray) -> FloatArray:
+    """The marginalised coefficients' basis at prediction points: the mean's, then zeros for the bias."""
+    h = mean.value_basis(xy)[:, : prior.n_mean]
+    if prior.n_bias == 0:
+        return h
+    return np.concatenate([h, np.zeros((xy.shape[0], prior.n_bias))], axis=1)
+
+
+def _quad_rows(r: FloatArray, cov: FloatArray, many: bool) -> FloatArray:
+    """``diag(R C R^T)`` over the last axis of ``r``; ``many`` (the bias's hundreds of columns) by matmul."""
+    if many:
+        return np.sum((r @ cov) * r, axis=-1)
+    if r.ndim == 3:
+        return np.einsum("ijk,kl,ijl->ij", r, cov, r)
+    return np.einsum("ij,jk,ik->i", r, cov, r)
 
 
 def _mean_prior(mean: _Mean, prior_std: tuple[float, float] | None) -> _MeanPrior:
@@ -745,10 +877,14 @@ def _residuals(design: _Design, mean: _Mean) -> FloatArray:
 
 
 def _exact_fit(design: _Design, kernel: Kernel, mean: _Mean, scale_e: float, scale_d: float,
-               jitter: float, block: int = 1024, prior: _MeanPrior | None = None) -> _ExactPosterior:
+               jitter: float, block: int = 1024, prior: _MeanPrior | None = None,
+               bias: AttitudeBias | None = None) -> _ExactPosterior:
+    """Dense fit; ``bias`` adds the attitude bias's ``G Sigma_c G^T`` to the slope block (marginalised
+    as extra coefficients with the mean's, :func:`_bias_columns`), which eq 75 then includes."""
     y = _residuals(design, mean)
     prior = prior if prior is not None else _MeanPrior(np.zeros(0))
     h_obs = _mean_design(design, mean)[:, : prior.n]
+    prior, h_obs = _with_bias(prior, h_obs, _bias_columns(design, bias))
     jit = jitter
     for _attempt in range(4):
         k = _exact_covariance(design, kernel, scale_e, scale_d, jit, block, hb=(h_obs, prior.var))
@@ -792,7 +928,7 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
     design, kernel = post.design, post.kernel
     q = xq.shape[0]
     mean = post.mean(xq)
-    h_q = post.mean.value_basis(xq)[:, : post.prior.n]
+    h_q = _query_basis(post.mean, post.prior, xq)
     mean += h_q @ post.delta_beta  # the marginalised mean's share: h^T B H^T alpha
     std = np.empty(q) if return_std else None
     xy_obs = np.concatenate([design.xy_e, design.xy_d])
@@ -1205,11 +1341,12 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
     basis, kernel = post.basis, post.kernel
     mean = post.mean(xq)
     p = post.prior.n
-    hm = post.mean.value_basis(xq)[:, :p]
+    many = post.prior.n_bias > 0
+    hm = _query_basis(post.mean, post.prior, xq)
     mean += hm @ post.delta_beta
     var = np.full(xq.shape[0], kernel.variance) if return_std else None
     if return_std and p:
-        var += np.einsum("ij,jk,ik->i", hm, post.beta_cov, hm)
+        var += _quad_rows(hm, post.beta_cov, many)
     inside = np.flatnonzero(basis.contains(xq))
     if return_std and cov_w is None:
         cov_w = _hilbert_covariance_of_weights(post)
@@ -1223,7 +1360,7 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
             var[idx] = posterior + truncation_variance(basis, kernel, xq[idx, 0], xq[idx, 1])
             if p:
                 r = hm[idx] - h @ post.e_mat
-                var[idx] += np.einsum("ij,jk,ik->i", r, post.beta_cov, r)
+                var[idx] += _quad_rows(r, post.beta_cov, many)
     std = None if var is None else np.sqrt(np.maximum(var, 0.0))
     return mean, std
 
@@ -1236,7 +1373,8 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
     xx, yy = np.meshgrid(x, y)
     cells = np.column_stack([xx.ravel(), yy.ravel()])
     p = post.prior.n
-    hm = post.mean.value_basis(cells)[:, :p]  # (ny * nx, p)
+    many = post.prior.n_bias > 0
+    hm = _query_basis(post.mean, post.prior, cells)  # (ny * nx, p)
     mean = (post.mean(cells) + hm @ post.delta_beta).reshape(y.size, x.size)
     px, py = basis.phi(0, x), basis.phi(1, y)  # (nx, mx), (ny, my)
     wmat = post.weights.reshape(mx, my)
@@ -1255,14 +1393,14 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
             r = hm.reshape(y.size, x.size, p).copy()
             for k in range(p):
                 r[:, :, k] -= (px @ post.e_mat[:, k].reshape(mx, my) @ py.T).T
-            var += np.einsum("ijk,kl,ijl->ij", r, post.beta_cov, r)
+            var += _quad_rows(r, post.beta_cov, many)
         std = np.sqrt(np.maximum(var, 0.0))
     outside = ~basis.contains(cells).reshape(y.size, x.size)
     if outside.any():
         ho = hm.reshape(y.size, x.size, p)[outside]
         mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta
         if std is not None:
-            std[outside] = np.sqrt(kernel.variance + np.einsum("ij,jk,ik->i", ho, post.beta_cov, ho))
+            std[outside] = np.sqrt(kernel.variance + _quad_rows(ho, post.beta_cov, many))
     return mean, std
 
 
@@ -1347,6 +1485,13 @@ class TerrainGP:
         Centre of the plane gradient's prior [m/m] (``mean="plane"``), e.g. 0 with ``gradient_std`` the
         tilt of site-sized windows of a regional DEM (an informative prior from outside the data). None:
         centred on the weighted least-squares fit to the elevations (with a vague ``gradient_std``).
+    attitude_bias : AttitudeBias or None
+        Model the rover's attitude error in the slopes as a Gauss-Markov bias along the travelled distance
+        (needs slopes with a path design, :func:`arcticnav.mapping.observations.grid_slopes` with
+        ``path_m=``): its knot values are marginalised with the mean's coefficients (both solvers; the log
+        marginal likelihood includes them), so an error that persists over several nodes is not read as
+        terrain. The slopes' own variances should then hold the white part only (``error_correlation=0``).
+        None (default): the diagonal noise model.
 
     Notes
     -----
@@ -1367,6 +1512,7 @@ class TerrainGP:
     max_basis: int = 6400
     mean_prior_std: tuple[float, float] | None = (100.0, 0.5)
     mean_prior_gradient: tuple[float, float] | None = None
+    attitude_bias: AttitudeBias | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.kernel, (SquaredExponential, SumKernel)):
@@ -1391,6 +1537,8 @@ class TerrainGP:
                 raise ValueError(f"mean_prior_gradient must be two finite numbers [m/m], got "
                                  f"{self.mean_prior_gradient!r}")
             self.mean_prior_gradient = g  # type: ignore[assignment]
+        if self.attitude_bias is not None and not isinstance(self.attitude_bias, AttitudeBias):
+            raise ValueError(f"attitude_bias must be an AttitudeBias or None, got {type(self.attitude_bias).__name__}")
         if not (math.isfinite(self.jitter) and self.jitter >= 0):
             raise ValueError(f"TerrainGP.jitter must be >= 0, got {self.jitter!r}")
         if self.domain is not None:
@@ -1411,7 +1559,8 @@ class TerrainGP:
         Recognised fields (all optional): ``variance_m2``, ``lengthscale_m`` (or ``kernel_terms``: a list of
         ``(variance_m2, lengthscale_m)`` pairs for a sum kernel), ``mean``, ``solver``,
         ``elevation_noise_scale``, ``slope_noise_scale``, ``jitter``, ``domain_m`` (xmin, xmax, ymin, ymax),
-        ``basis_factor``, ``margin_lengthscales``, ``max_basis``, ``mean_prior_std``, ``mean_prior_gradient``. The intended home of these fields is a
+        ``basis_factor``, ``margin_lengthscales``, ``max_basis``, ``mean_prior_std``, ``mean_prior_gradient``,
+        ``attitude_sigma`` [tan] with ``attitude_corr_m`` [m] (:class:`AttitudeBias`). The intended home of these fields is a
         ``MappingConfig`` model in :mod:`arcticnav.config`.
         """
         get = cfg.get if isinstance(cfg, dict) else (lambda k, d=None: getattr(cfg, k, d))
@@ -1428,7 +1577,9 @@ class TerrainGP:
                    margin_lengthscales=float(get("margin_lengthscales", 2.5)),
                    max_basis=int(get("max_basis", 6400)),
                    mean_prior_std=get("mean_prior_std", (100.0, 0.5)),
-                   mean_prior_gradient=get("mean_prior_gradient"))
+                   mean_prior_gradient=get("mean_prior_gradient"),
+                   attitude_bias=(None if get("attitude_sigma") is None else
+                                  AttitudeBias(float(get("attitude_sigma")), float(get("attitude_corr_m", 20.0)))))
 
     # -- fitting ------------------------------------------------------------------------------------
 
@@ -1458,7 +1609,8 @@ class TerrainGP:
 
             res = fit_hyperparameters(elevations, slopes, kernel=kernel, mean=self.mean,
                                       solver=self.solver, elevation_noise_scale=se, slope_noise_scale=sd,
-                                      margin_lengthscales=self.margin_lengthscales)
+                                      margin_lengthscales=self.margin_lengthscales,
+                                      attitude_bias=self.attitude_bias)
             kernel, se, sd = res.kernel, res.elevation_noise_scale, res.slope_noise_scale
         self._post = self._solve(design, kernel, se, sd)
         self._cov_w = None
@@ -1478,7 +1630,8 @@ class TerrainGP:
         mean = _fit_mean(design, self.mean, centre)
         prior = _mean_prior(mean, self.mean_prior_std)
         if self.solver == "exact":
-            return _exact_fit(design, kernel, mean, se, sd, self.jitter, prior=prior)
+            return _exact_fit(design, kernel, mean, se, sd, self.jitter, prior=prior, bias=self.attitude_bias)
+        bias_cols = _bias_columns(design, self.attitude_bias)
         basis = HilbertBasis.for_region(self._region(design), kernel.min_lengthscale,
                                         basis_factor=self.basis_factor, max_basis=self.max_basis,
                                         margin_m=basis_margin_m(kernel, self.margin_lengthscales))
@@ -1488,9 +1641,10 @@ class TerrainGP:
         stats_d = _hilbert_stats(basis, design.xy_d, design.u_d, y[n_e:], design.var_d)
         sqrt_s, chol, beta, lml = _hilbert_solve(stats_e, stats_d, basis, kernel, se, sd)
         post = _HilbertPosterior(basis, kernel, mean, sqrt_s, chol, sqrt_s * beta, lml, prior)
+        prior, h = _with_bias(prior, _mean_design(design, mean)[:, : prior.n], bias_cols)
         if prior.n == 0:
             return post
-        h = _mean_design(design, mean)[:, : prior.n]
+        post = replace(post, prior=prior)
         ve, vd = se * design.var_e, sd * design.var_d
         q = (_hilbert_project(basis, design.xy_e, None, h[:n_e], ve)
              + _hilbert_project(basis, design.xy_d, design.u_d, h[n_e:], vd))
@@ -1577,7 +1731,8 @@ class TerrainGP:
         post = self._require_fit()
         m = post.mean
         coef = np.concatenate([[m.offset_m], m.gradient])
-        coef[: post.delta_beta.size] += post.delta_beta
+        n_mean = post.prior.n_mean
+        coef[:n_mean] += post.delta_beta[:n_mean]
         return float(coef[0]), coef[1:].copy(), m.ref_xy.copy()
 
     @property

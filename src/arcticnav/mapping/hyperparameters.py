@@ -39,6 +39,7 @@ from scipy import optimize
 from scipy.linalg import lapack
 
 from arcticnav.mapping.gp import (
+    AttitudeBias,
     ElevationObs,
     HilbertBasis,
     Kernel,
@@ -46,6 +47,7 @@ from arcticnav.mapping.gp import (
     SquaredExponential,
     SumKernel,
     TerrainGP,
+    _bias_columns,
     _design,
     _exact_fit,
     _fit_mean,
@@ -55,6 +57,7 @@ from arcticnav.mapping.gp import (
     _mean_design,
     _mean_prior,
     _residuals,
+    _with_bias,
     basis_margin_m,
 )
 
@@ -335,6 +338,7 @@ def fit_hyperparameters(
     range_factor: float = 1.3,
     max_rounds: int = 6,
     max_iter: int = 60,
+    attitude_bias: AttitudeBias | None = None,
 ) -> HyperparameterFit:
     """Maximise the log marginal likelihood (eq 75) over variances, length scales and noise scales.
 
@@ -382,6 +386,11 @@ def fit_hyperparameters(
         Each round searches every ``l_i`` within ``[l_i / range_factor, l_i * range_factor]`` on a basis
         built for that range; a round that ends on a range edge starts another one there.
     max_rounds, max_iter : int
+    attitude_bias : AttitudeBias, optional
+        Marginalise the slopes' along-path attitude bias in the likelihood, as :class:`TerrainGP` does with
+        the same ``attitude_bias`` (its knot values become extra columns of unit prior variance, whitened by
+        the OU prior's Cholesky factor); its sigma and correlation length are held, not fitted. The slope
+        noise scale then scales the white part only.
 
     Returns
     -------
@@ -394,7 +403,9 @@ def fit_hyperparameters(
     mean_fn = _fit_mean(design, mean, mean_gradient if mean == "plane" else None)
     y = _residuals(design, mean_fn)
     mean_prior = _mean_prior(mean_fn, mean_prior_std)
-    h_obs = _mean_design(design, mean_fn)[:, : mean_prior.n] if mean_prior.n else None
+    mean_prior, h_all = _with_bias(mean_prior, _mean_design(design, mean_fn)[:, : mean_prior.n],
+                                   _bias_columns(design, attitude_bias))
+    h_obs = h_all if mean_prior.n else None
     lo = np.log([variance_bounds_m2[0], lengthscale_bounds_m[0]] * n_parts + [noise_scale_bounds[0]] * 2)
     hi = np.log([variance_bounds_m2[1], lengthscale_bounds_m[1]] * n_parts + [noise_scale_bounds[1]] * 2)
     x0 = np.clip(_log_params(kernel, elevation_noise_scale, slope_noise_scale), lo, hi)
@@ -428,7 +439,7 @@ def fit_hyperparameters(
             x[free] = xf
             try:
                 post = _exact_fit(design, _kernel_from(x, n_parts), mean_fn, math.exp(x[-2]), math.exp(x[-1]), 1e-8,
-                                  prior=mean_prior)
+                                  prior=_mean_prior(mean_fn, mean_prior_std), bias=attitude_bias)
             except np.linalg.LinAlgError:
                 return 1e300
             return -(post.lml + (_log_prior(x, mu, prec)[0] if hyperprior is not None else 0.0))

@@ -12,6 +12,7 @@ Pure functions; inputs are never modified.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -145,6 +146,8 @@ def grid_slopes(
     origin_xy_m: tuple[float, float] = (0.0, 0.0),
     min_count: int = 1,
     error_correlation: float = 0.0,
+    path_m: ArrayLike | None = None,
+    knot_spacing_m: float = 5.0,
 ) -> SlopeObs:
     """Average world-frame slope samples on a regular grid (thesis 5.3: 5 m grid, 2.5 m radius).
 
@@ -169,6 +172,17 @@ def grid_slopes(
         Correlation rho of the sample errors at one node: the mean's variance is
         ``mean(var) * (rho + (1 - rho) / n)``. 0 treats samples as independent; image-slope errors from
         one frame are correlated (texture, pose), so real data want rho > 0.
+    path_m : (N,) array_like, optional
+        The rover's travelled distance (odometry) when each sample was taken [m]. Adds the attitude-bias
+        design to the nodes: knots every ``knot_spacing_m`` of path (multiples of it, from below the first
+        sample to above the last) and, per node, the mean over its samples of their linear-interpolation
+        weights on the knots (``SlopeObs.path_knots_m``, ``path_weights``; see
+        :class:`arcticnav.mapping.gp.AttitudeBias`). The shared tilt is then modelled, not averaged, so give
+        the white part of the sample variance and ``error_correlation=0``.
+    knot_spacing_m : float
+        Knot spacing of the bias along the path [m] (with ``path_m``). A linear interpolant of an OU
+        process of correlation length c between knots d apart keeps ``(1 + exp(-d / c)) / 2`` of its
+        variance midway (5 m at 20 m: 0.89), and a node's average over ~10 m of path smooths the rest.
 
     Returns
     -------
@@ -190,6 +204,16 @@ def grid_slopes(
         raise ValueError(f"spacing_m and radius_m must be > 0, got {spacing_m}, {radius_m}")
     if not 0.0 <= error_correlation <= 1.0:
         raise ValueError(f"error_correlation must be in [0, 1], got {error_correlation}")
+    s_path = None
+    if path_m is not None:
+        s_path = np.array(path_m, dtype=np.float64, copy=True)
+        if s_path.shape != (p.shape[0],):
+            raise ValueError(f"path_m must have shape ({p.shape[0]},) to match xy, got {s_path.shape}")
+        if not np.all(np.isfinite(s_path)):
+            raise ValueError("path_m contains NaN or inf (the travelled distance of every sample is needed)")
+        if not (math.isfinite(knot_spacing_m) and knot_spacing_m > 0):
+            raise ValueError(f"knot_spacing_m must be > 0, got {knot_spacing_m}")
+        s_path = s_path[finite]
     p, g, v = p[finite], g[finite], v[finite]  # NaN samples (off-ground pixels) are skipped
     if p.shape[0] == 0:
         raise ValueError("all slope samples are NaN")
@@ -220,7 +244,30 @@ def grid_slopes(
     if not ok.any():
         raise ValueError(f"no grid node has {min_count} or more slope samples")
     nodes_xy = o + uniq[ok] * spacing_m
-    return SlopeObs(nodes_xy, mean[ok], var_node[ok])
+    if s_path is None:
+        return SlopeObs(nodes_xy, mean[ok], var_node[ok])
+    knots, weights = _path_hat_weights(s_path[sample], inv, uniq.shape[0], count, knot_spacing_m)
+    return SlopeObs(nodes_xy, mean[ok], var_node[ok], path_knots_m=knots, path_weights=weights[ok])
+
+
+def _path_hat_weights(s: FloatArray, node: NDArray[np.intp], n_nodes: int, count: FloatArray,
+                      spacing_m: float) -> tuple[FloatArray, FloatArray]:
+    """Knots every ``spacing_m`` of path covering ``s`` and each node's mean hat weights on them.
+
+    ``s`` (P,) is the path distance of each (sample, node) pair and ``node`` (P,) its node; ``count`` the
+    samples per node. Returns ``knots (K,)`` and ``weights (n_nodes, K)``, rows summing to 1.
+    """
+    k0 = math.floor(float(s.min()) / spacing_m)
+    k1 = max(math.ceil(float(s.max()) / spacing_m), k0 + 1)
+    knots = np.arange(k0, k1 + 1, dtype=np.float64) * spacing_m
+    t = (s - knots[0]) / spacing_m
+    left = np.clip(np.floor(t).astype(np.int64), 0, knots.size - 2)
+    frac = t - left
+    weights = np.zeros((n_nodes, knots.size))
+    np.add.at(weights, (node, left), 1.0 - frac)
+    np.add.at(weights, (node, left + 1), frac)
+    weights /= count[:, None]
+    return knots, weights
 
 
 # ----------------------------------------------------------------------------------------------------
