@@ -485,6 +485,11 @@ class MappingConfig(_Model):
     slope_error_correlation: float = Field(
         0.0, ge=0, le=1, description="correlation of slope-sample errors at one node (0: independent)"
     )
+    attitude_sigma: float | None = Field(
+        None, gt=0, description="per-axis std of the rover's attitude error in the slopes [tan; 0.0175 = 1 deg]; "
+        "None: off. Needs slopes with path_m (docs/terrain.md round 7)"
+    )
+    attitude_corr_m: float = Field(20.0, gt=0, description="correlation length of the attitude error along the path [m]")
     tiled: bool = Field(False, description="tiled solver on dask.distributed (maps past one machine)")
     tile_m: float = Field(500.0, gt=0, description="tile core side [m]")
     tile_overlap_m: float | None = Field(None, ge=0, description="blend zone per side [m]; None: 3 x longest l")

@@ -75,3 +75,26 @@ def test_bad_files_give_clear_errors(tmp_path):
     pq.write_table(pa.table({"x_m": ["a"], "y_m": [0.0], "z_m": [1.0], "var_m2": [1.0]}), tmp_path / "s.parquet")
     with pytest.raises(ValueError, match="not numeric"):
         read_columns(tmp_path / "s.parquet", ELEVATION_COLUMNS)
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_slopes_with_path_column_carry_the_attitude_bias_design(tmp_path, suffix):
+    rng = np.random.default_rng(3)
+    s = np.sort(rng.uniform(0, 40, 30))
+    cols = {"x_m": s, "y_m": np.zeros(30), "dzdx": rng.normal(0, 0.1, 30), "dzdy": rng.normal(0, 0.1, 30),
+            "var": np.full(30, 1e-3), "path_m": s}
+    obs = read_slopes(write_columns(tmp_path / f"p{suffix}", cols), knot_spacing_m=5.0)
+    assert obs.path_knots_m[0] <= s.min() and obs.path_knots_m[-1] >= s.max()
+    np.testing.assert_allclose(np.diff(obs.path_knots_m), 5.0)
+    np.testing.assert_allclose(obs.path_weights.sum(axis=1), 1.0)
+    # the hat weights interpolate the path distance itself
+    np.testing.assert_allclose(obs.path_weights @ obs.path_knots_m, s, atol=1e-9)
+    del cols["path_m"]
+    assert read_slopes(write_columns(tmp_path / f"q{suffix}", cols)).path_weights is None
+
+
+def test_non_finite_path_distance_is_rejected(tmp_path):
+    cols = {"x_m": [0.0, 1.0], "y_m": [0.0, 0.0], "dzdx": [0.0, 0.0], "dzdy": [0.0, 0.0], "var": [1e-3, 1e-3],
+            "path_m": [0.0, np.nan]}
+    with pytest.raises(ValueError, match="path_m"):
+        read_slopes(write_columns(tmp_path / "n.csv", cols))

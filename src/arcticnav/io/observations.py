@@ -1,7 +1,8 @@
 """Observation files for the terrain map (``arcticnav map``): CSV with a header row, or Parquet.
 
 - elevations: ``x_m,y_m,z_m,var_m2`` (world ENU metres; variance in m^2);
-- slopes: ``x_m,y_m,dzdx,dzdy,var`` (tan values; variance in (m/m)^2).
+- slopes: ``x_m,y_m,dzdx,dzdy,var`` (tan values; variance in (m/m)^2), optionally ``path_m`` (the
+  rover's travelled distance when the slope was observed, for the along-path attitude-error model).
 
 The format follows the suffix: ``.parquet``/``.pq`` are read (and written) with pyarrow (optional
 dependency, the ``parquet`` extra: ``pip install "arcticnav[parquet]"``); anything else is CSV. Extra
@@ -16,9 +17,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.mapping.gp import ElevationObs, SlopeObs
+from arcticnav.mapping.observations import slope_path_design
 
 ELEVATION_COLUMNS = ("x_m", "y_m", "z_m", "var_m2")
 SLOPE_COLUMNS = ("x_m", "y_m", "dzdx", "dzdy", "var")
+SLOPE_PATH_COLUMN = "path_m"  # optional: travelled distance [m] at each slope (attitude-bias model)
 PARQUET_SUFFIXES = (".parquet", ".pq")
 
 __all__ = ["ELEVATION_COLUMNS", "SLOPE_COLUMNS", "read_columns", "read_elevations", "read_slopes",
@@ -37,12 +40,14 @@ def _pyarrow_parquet():
     return pq
 
 
-def _read_csv(path: Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.float64]]:
+def _read_csv(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()
+              ) -> dict[str, NDArray[np.float64]]:
     try:
         header = path.read_text().splitlines()[0].split(",")
     except (OSError, IndexError, UnicodeDecodeError) as exc:
         raise ValueError(f"cannot read observations {path}: expected a CSV with columns {','.join(columns)}") from exc
     names = [h.strip() for h in header]
+    columns = columns + tuple(c for c in optional if c in names)
     missing = [c for c in columns if c not in names]
     if missing:
         raise ValueError(f"{path}: missing column {missing[0]!r}; expected {','.join(columns)}")
@@ -53,7 +58,8 @@ def _read_csv(path: Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.floa
     return {c: data[:, k] for k, c in enumerate(columns)}
 
 
-def _read_parquet(path: Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.float64]]:
+def _read_parquet(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()
+                  ) -> dict[str, NDArray[np.float64]]:
     pq = _pyarrow_parquet()
     try:
         names = pq.read_schema(path).names
@@ -62,6 +68,7 @@ def _read_parquet(path: Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.
     missing = [c for c in columns if c not in names]
     if missing:
         raise ValueError(f"{path}: missing column {missing[0]!r}; expected {','.join(columns)}")
+    columns = columns + tuple(c for c in optional if c in names)
     table = pq.read_table(path, columns=list(columns))
     out = {}
     for c in columns:
@@ -74,8 +81,9 @@ def _read_parquet(path: Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.
     return out
 
 
-def read_columns(path: str | Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.float64]]:
-    """Named float64 columns of a CSV or Parquet file.
+def read_columns(path: str | Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()
+                 ) -> dict[str, NDArray[np.float64]]:
+    """Named float64 columns of a CSV or Parquet file; the ``optional`` ones only where the file has them.
 
     Raises
     ------
@@ -85,7 +93,7 @@ def read_columns(path: str | Path, columns: tuple[str, ...]) -> dict[str, NDArra
     p = Path(path)
     if not p.is_file():
         raise ValueError(f"observation file not found: {p}")
-    return _read_parquet(p, columns) if _is_parquet(p) else _read_csv(p, columns)
+    return _read_parquet(p, columns, optional) if _is_parquet(p) else _read_csv(p, columns, optional)
 
 
 def read_elevations(path: str | Path) -> ElevationObs:
@@ -94,10 +102,21 @@ def read_elevations(path: str | Path) -> ElevationObs:
     return ElevationObs(np.column_stack([c["x_m"], c["y_m"]]), c["z_m"], c["var_m2"])
 
 
-def read_slopes(path: str | Path) -> SlopeObs:
-    """Slope observations (``x_m,y_m,dzdx,dzdy,var``) from a CSV or Parquet file."""
-    c = read_columns(path, SLOPE_COLUMNS)
-    return SlopeObs(np.column_stack([c["x_m"], c["y_m"]]), np.column_stack([c["dzdx"], c["dzdy"]]), c["var"])
+def read_slopes(path: str | Path, *, knot_spacing_m: float = 5.0) -> SlopeObs:
+    """Slope observations (``x_m,y_m,dzdx,dzdy,var``) from a CSV or Parquet file.
+
+    An optional ``path_m`` column (the rover's travelled odometry distance when each slope was observed)
+    gives the observations the along-path attitude-bias design (knots every ``knot_spacing_m``;
+    :func:`arcticnav.mapping.observations.slope_path_design`), which ``MappingConfig.attitude_sigma``
+    uses.
+    """
+    c = read_columns(path, SLOPE_COLUMNS, optional=(SLOPE_PATH_COLUMN,))
+    design = {}
+    if SLOPE_PATH_COLUMN in c:
+        knots, weights = slope_path_design(c[SLOPE_PATH_COLUMN], knot_spacing_m=knot_spacing_m)
+        design = {"path_knots_m": knots, "path_weights": weights}
+    return SlopeObs(np.column_stack([c["x_m"], c["y_m"]]), np.column_stack([c["dzdx"], c["dzdy"]]), c["var"],
+                    **design)
 
 
 def write_columns(path: str | Path, data: dict[str, NDArray[np.float64]]) -> Path:

@@ -63,6 +63,8 @@ def build_map(
     res = float(resolution_m if resolution_m is not None else cfg.resolution_m)
     t0 = time.perf_counter()
     gp = TerrainGP.from_config(cfg)
+    if cfg.attitude_sigma is not None and (slopes is None or slopes.path_weights is None):
+        raise ValueError("attitude_sigma needs slope observations with their travelled distance (a path_m column)")
     if not cfg.tiled:
         gp.domain = tuple(float(b) for b in bounds)  # type: ignore[assignment]
         gp.fit(elevations=elevations, slopes=slopes, optimize=cfg.optimize)
@@ -70,6 +72,8 @@ def build_map(
         return grid, {"kernel": _kernel_info(gp.kernel_), "elevation_noise_scale": gp.elevation_noise_scale_,
                       "slope_noise_scale": gp.slope_noise_scale_, "seconds": time.perf_counter() - t0,
                       "tiled": False}
+    if cfg.attitude_sigma is not None:
+        raise ValueError("the tiled map has no attitude-bias model yet: set attitude_sigma to None with tiled")
     from arcticnav.mapping.tiled import tiled_map
 
     kernel, se, sd = gp.kernel, cfg.elevation_noise_scale, cfg.slope_noise_scale

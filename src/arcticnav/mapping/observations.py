@@ -22,7 +22,7 @@ from arcticnav.mapping.gp import ElevationObs, SlopeObs
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["LandmarkSelection", "select_landmarks", "landmark_elevations", "grid_slopes"]
+__all__ = ["LandmarkSelection", "select_landmarks", "landmark_elevations", "grid_slopes", "slope_path_design"]
 
 
 @dataclass(frozen=True)
@@ -248,6 +248,25 @@ def grid_slopes(
         return SlopeObs(nodes_xy, mean[ok], var_node[ok])
     knots, weights = _path_hat_weights(s_path[sample], inv, uniq.shape[0], count, knot_spacing_m)
     return SlopeObs(nodes_xy, mean[ok], var_node[ok], path_knots_m=knots, path_weights=weights[ok])
+
+
+def slope_path_design(path_m: ArrayLike, *, knot_spacing_m: float = 5.0) -> tuple[FloatArray, FloatArray]:
+    """The attitude-bias design of slope observations that each carry one travelled distance.
+
+    For observations that are already single samples or nodes (e.g. read from a file with a ``path_m``
+    column), each row's bias is the linear interpolant of the bias knots at its path distance ``path_m``
+    (the rover's odometry distance when it was observed). Returns ``(knots (K,), weights (N, K))`` for
+    ``SlopeObs(..., path_knots_m=knots, path_weights=weights)``; :func:`grid_slopes` builds the same for
+    grid nodes from their samples.
+    """
+    s = np.array(path_m, dtype=np.float64, copy=True).reshape(-1)
+    if s.size == 0:
+        raise ValueError("slope_path_design needs at least one path distance")
+    if not np.all(np.isfinite(s)):
+        raise ValueError("path_m contains NaN or inf (the travelled distance of every observation is needed)")
+    if not (math.isfinite(knot_spacing_m) and knot_spacing_m > 0):
+        raise ValueError(f"knot_spacing_m must be > 0, got {knot_spacing_m}")
+    return _path_hat_weights(s, np.arange(s.size), s.size, np.ones(s.size), knot_spacing_m)
 
 
 def _path_hat_weights(s: FloatArray, node: NDArray[np.intp], n_nodes: int, count: FloatArray,
