@@ -204,3 +204,24 @@ def test_localize_rejects_bad_input(short_traverse, tmp_path):
         RUNNER.invoke(app, ["localize", str(short_traverse), "--out", str(tmp_path / "o"), "--particles", "0"]),
         "--particles",
     )
+
+
+def test_map_command_models_the_attitude_error_along_the_path(tmp_path):
+    from arcticnav.io.geotiff import read_map_tif
+
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(-30, 30, size=(150, 2))
+    np.savetxt(tmp_path / "elev.csv", np.column_stack([xy, 0.1 * xy[:, 0], np.full(150, 0.01)]), delimiter=",",
+               header="x_m,y_m,z_m,var_m2", comments="")
+    s = np.arange(0.0, 40.0, 0.5)  # slopes along a straight drive, each with its travelled distance
+    cols = np.column_stack([s - 20.0, np.zeros_like(s), np.full(s.size, 0.1), np.zeros_like(s), np.full(s.size, 1e-4), s])
+    np.savetxt(tmp_path / "slopes.csv", cols, delimiter=",", header="x_m,y_m,dzdx,dzdy,var,path_m", comments="")
+    base = ["map", "--bounds", "-20", "20", "-20", "20", "--origin-lat", "58.55", "--origin-lon", "-134.45",
+            "--elevations", str(tmp_path / "elev.csv"), "--slopes", str(tmp_path / "slopes.csv"), "--resolution", "4"]
+    for name, extra in (("plain", []), ("att", ["--attitude-sigma-deg", "1.0"])):
+        result = RUNNER.invoke(app, [*base, "--out", str(tmp_path / f"{name}.tif"), *extra])
+        assert result.exit_code == 0, result.output
+    plain, att = read_map_tif(tmp_path / "plain.tif"), read_map_tif(tmp_path / "att.tif")
+    assert np.all(att.std_m >= plain.std_m - 1e-6) and np.median(att.std_m / plain.std_m) > 1.01
+    _one_error_line(RUNNER.invoke(app, [*base, "--out", str(tmp_path / "x.tif"), "--attitude-sigma-deg", "-1"]),
+                    "attitude")

@@ -316,6 +316,9 @@ def build_map(
     workers: Annotated[int, typer.Option(help="LocalCluster workers with --tiled")] = 2,
     tile_m: Annotated[float, typer.Option(help="tile core side with --tiled [m]")] = 500.0,
     config_file: Annotated[Path | None, typer.Option("--config", help="MappingConfig YAML (options override it)")] = None,
+    attitude_sigma_deg: Annotated[float | None, typer.Option(
+        help="model the rover's attitude error in the slopes: per-axis std [deg] (needs a path_m column)")] = None,
+    attitude_corr_m: Annotated[float, typer.Option(help="correlation length of that error along the path [m]")] = 20.0,
 ) -> None:
     """Gaussian-process terrain map (thesis ch. 5) from elevation and slope observation files."""
     with _domain_errors(ctx):
@@ -334,6 +337,11 @@ def build_map(
             "variance_m2": variance, "lengthscale_m": lengthscale, "optimize": optimize, "resolution_m": resolution,
             "tiled": tiled, "scheduler": scheduler, "n_workers": workers, "tile_m": tile_m,
         })
+        if attitude_sigma_deg is not None:
+            if not 0.0 < attitude_sigma_deg < 45.0:
+                raise ValueError(f"--attitude-sigma-deg must be in (0, 45), got {attitude_sigma_deg}")
+            cfg = cfg.model_copy(update={"attitude_sigma": float(np.tan(np.radians(attitude_sigma_deg))),
+                                         "attitude_corr_m": attitude_corr_m})
         cfg = MappingConfig.model_validate(cfg.model_dump())  # re-validate the overrides
         grid, _info = build(read_elevations(elevations), read_slopes(slopes) if slopes is not None else None,
                             bounds, config=cfg)
