@@ -12,6 +12,12 @@ scored as the eval does (12 m site grid; within the hull a 6 m grid, finer for s
 No command line: edit the constants below. Run with ``nice .venv/bin/python benchmarks/terrain_calibration.py``.
 Prints tables and writes ``out/terrain_calibration/results.json`` (per-site results are cached in
 ``out/terrain_calibration/cache/``; delete them to recompute).
+
+Round 7 (the eval's along-path attitude-bias model on, ``out/terrain_v7_*``):
+``nice .venv/bin/python benchmarks/terrain_calibration.py v7`` (the 3 reported runs; ``v7 seeds`` adds the simulated
+seeds 1-7 of ``out/terrain_v7_diag/sim_att_seed<k>``). The oracle's model then carries the map's ``attitude_bias``
+(``MapModel.attitude_bias``) and the geometry the slopes' path design; ``V7_N_DRAWS`` draws per map. Writes
+``out/terrain_calibration_v7/results.json`` (caches in ``out/terrain_calibration_v7/cache/``).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import numpy as np
 
 from arcticnav.eval import terrain_calibration as tc
 from arcticnav.eval.terrain import LandmarkSynthesis, SlopeSynthesis, TerrainEvalConfig
+from arcticnav.mapping.gp import AttitudeBias
 from arcticnav.mapping.observations import LandmarkSelection
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,6 +61,13 @@ GRID_CHECK = ("sim", 0.25, "L", 8.0, 4.0)
 #: the site: 16 cells at 6 m, whose coverage can only be 1, 15/16 or below 0.9)
 MIN_HULL_CELLS = 300
 SEEDS = 8  # the simulated preset's terrain seeds of docs/terrain.md (0-7)
+#: round 7: the runs with the attitude-bias model, their draws per map, output folder
+V7_SITES: tuple[tuple[str, str], ...] = (("sim", "out/terrain_v7_sim"), ("hef", "out/terrain_v7_hef"),
+                                         ("sg", "out/terrain_v7_sg"))
+V7_SEED_SITES: tuple[tuple[str, str], ...] = tuple((f"sim_seed{k}", f"out/terrain_v7_diag/sim_att_seed{k}")
+                                                   for k in range(1, 8))
+V7_N_DRAWS = 100
+V7_OUT = ROOT / "out" / "terrain_calibration_v7"
 
 
 def _tuples(x):
@@ -102,8 +116,10 @@ def model_for(row: dict, regional: dict, cfg: TerrainEvalConfig) -> tc.MapModel:
         raise ValueError("the oracle models the eval's default: a plane with the regional gradient prior")
     kernel = tc.kernel_from_terms([(p["variance_m2"], p["lengthscale_m"]) for p in row["kernel"]])
     grad_std = float(regional.get("gradient_std", regional["gradient_rms"]))
+    ab = row.get("attitude_bias")  # round 7: the map's along-path attitude-bias model (None: white slope noise)
+    bias = None if ab is None else AttitudeBias(float(ab["sigma"]), float(ab["corr_m"]))
     return tc.MapModel(kernel, float(row["elevation_noise_scale"]), float(row["slope_noise_scale"]),
-                       (float(cfg.mean_prior_std[0]), grad_std))
+                       (float(cfg.mean_prior_std[0]), grad_std), attitude_bias=bias)
 
 
 def _result_dict(res: tc.OracleResult, real: dict, rng: np.random.Generator) -> dict:
@@ -140,14 +156,16 @@ def _result_dict(res: tc.OracleResult, real: dict, rng: np.random.Generator) -> 
     return out
 
 
-def run_site(label: str, run_dir: str) -> dict:
+def run_site(label: str, run_dir: str, *, n_draws: int = N_DRAWS, out: Path = OUT,
+             check_scalable: bool | None = None) -> dict:
     """Oracle results of one eval run, cached by its metrics, config and the oracle settings."""
     d = ROOT / run_dir
     metrics_text = (d / "metrics.json").read_text()
     config_text = (d / "config.json").read_text()
-    key = hashlib.sha1((metrics_text + config_text + f"{N_DRAWS} {RESOLUTION_M} {HULL_RESOLUTION_M} "
-                        f"{label in CHECK_SCALABLE} hull>={MIN_HULL_CELLS}").encode()).hexdigest()[:12]
-    cache = OUT / "cache" / f"{label}_{key}.json"
+    scal = label in CHECK_SCALABLE if check_scalable is None else check_scalable
+    key = hashlib.sha1((metrics_text + config_text + f"{n_draws} {RESOLUTION_M} {HULL_RESOLUTION_M} "
+                        f"{scal} hull>={MIN_HULL_CELLS}").encode()).hexdigest()[:12]
+    cache = out / "cache" / f"{label}_{key}.json"
     if cache.exists():
         return json.loads(cache.read_text())
     metrics, cfg = json.loads(metrics_text), load_config(d / "config.json")
@@ -172,13 +190,15 @@ def run_site(label: str, run_dir: str) -> dict:
             g = geo if short == "LS" else geo.without_slopes()
             seed = [int(hashlib.sha1(label.encode()).hexdigest()[:8], 16), i, j]
             t1 = time.perf_counter()
-            res = tc.coverage_oracle(g, model, bounds, np.random.default_rng(seed), n_draws=N_DRAWS,
+            res = tc.coverage_oracle(g, model, bounds, np.random.default_rng(seed), n_draws=n_draws,
                                      resolution_m=RESOLUTION_M,
                                      hull_resolution_m=hull_resolution_m(row["hull_area_frac"], bounds),
-                                     check_scalable=label in CHECK_SCALABLE)
+                                     check_scalable=scal)
             entry[short] = {**_result_dict(res, row[name], np.random.default_rng(seed + [99])),
                             "kernel": row[name]["kernel"], "elevation_noise_scale": model.elevation_noise_scale,
                             "slope_noise_scale": model.slope_noise_scale, "mean_prior_std": model.mean_prior_std,
+                            "attitude_bias": None if model.attitude_bias is None or g.n_slope_nodes == 0 else
+                            dataclasses.asdict(model.attitude_bias),
                             "seconds": time.perf_counter() - t1}
             print(f"  {label} {int(100 * frac)} % {short}: coverage mean {entry[short]['coverage_site']['mean']:.3f}, "
                   f"P(in band) {entry[short]['coverage_site']['p_in_band']:.2f}, z2 {entry[short]['z2_site_mean']:.2f} "
@@ -192,15 +212,15 @@ def run_site(label: str, run_dir: str) -> dict:
     return result
 
 
-def run_site_attitude(label: str, run_dir: str) -> dict:
+def run_site_attitude(label: str, run_dir: str, *, n_draws: int = N_DRAWS, out: Path = OUT) -> dict:
     """The maps with slopes again, with the slope errors drawn from the eval's own noise process (the rover's
     correlated attitude tilt plus white sample noise, :func:`tc.attitude_slope_noise`) while the map keeps its
     white-noise model: does the correlated attitude error explain the tight maps with slopes? Cached."""
     d = ROOT / run_dir
     metrics_text, config_text = (d / "metrics.json").read_text(), (d / "config.json").read_text()
-    key = hashlib.sha1((metrics_text + config_text + f"att {N_DRAWS} {RESOLUTION_M} {HULL_RESOLUTION_M} hull>={MIN_HULL_CELLS}").encode()
+    key = hashlib.sha1((metrics_text + config_text + f"att {n_draws} {RESOLUTION_M} {HULL_RESOLUTION_M} hull>={MIN_HULL_CELLS}").encode()
                        ).hexdigest()[:12]
-    cache = OUT / "cache" / f"{label}_{key}_attitude.json"
+    cache = out / "cache" / f"{label}_{key}_attitude.json"
     if cache.exists():
         return json.loads(cache.read_text())
     metrics, cfg = json.loads(metrics_text), load_config(d / "config.json")
@@ -209,15 +229,15 @@ def run_site_attitude(label: str, run_dir: str) -> dict:
     obs, length = tc.eval_observations(terrain, cfg)
     grad = np.asarray(terrain.gradient(obs.slope_xy_m[:, 0], obs.slope_xy_m[:, 1]))
     geoms = tc.eval_geometries(terrain, cfg)
-    out = {}
+    found = {}
     for i, row in enumerate(metrics["table7"]):
         frac = float(row["fraction"])
         model = model_for(row["gp_landmarks_slopes"], metrics["regional_prior"], cfg)
         seed = [int(hashlib.sha1(label.encode()).hexdigest()[:8], 16), i, 7]
         t1 = time.perf_counter()
-        noise = tc.attitude_slope_noise(obs, frac, cfg.slopes, length, N_DRAWS, np.random.default_rng(seed + [1]),
+        noise = tc.attitude_slope_noise(obs, frac, cfg.slopes, length, n_draws, np.random.default_rng(seed + [1]),
                                         sample_gradient=grad)
-        res = tc.coverage_oracle(geoms[frac], model, bounds, np.random.default_rng(seed), n_draws=N_DRAWS,
+        res = tc.coverage_oracle(geoms[frac], model, bounds, np.random.default_rng(seed), n_draws=n_draws,
                                  resolution_m=RESOLUTION_M,
                                  hull_resolution_m=hull_resolution_m(row["hull_area_frac"], bounds), slope_noise=noise)
         e = {**_result_dict(res, row["gp_landmarks_slopes"], np.random.default_rng(seed + [99])),
@@ -225,10 +245,10 @@ def run_site_attitude(label: str, run_dir: str) -> dict:
         print(f"  {label} {int(100 * frac)} % LS_att: coverage mean {e['coverage_site']['mean']:.3f}, hull "
               f"{e['coverage_hull']['mean']:.3f}, z2 {e['z2_site_mean']:.2f} / hull {e['z2_hull_mean']:.2f} "
               f"({e['seconds']:.0f} s)", flush=True)
-        out[str(frac)] = e
+        found[str(frac)] = e
     cache.parent.mkdir(parents=True, exist_ok=True)
-    cache.write_text(json.dumps(out, indent=1))
-    return out
+    cache.write_text(json.dumps(found, indent=1))
+    return found
 
 
 def grid_check() -> dict:
@@ -272,7 +292,7 @@ def print_tables(results: list[dict]) -> list[str]:
     return lines
 
 
-def aggregate(results: list[dict], labels: list[str], rng: np.random.Generator) -> dict:
+def aggregate(results: list[dict], labels: list[str], rng: np.random.Generator, kinds: tuple = KINDS) -> dict:
     """Pooled over maps: the oracle's expected share of maps in the band vs the real maps' share."""
     p, real_in, z2_oracle, z2_real, cov_means, draws = [], [], [], [], [], []
     p_hull, real_hull_in = [], []
@@ -324,11 +344,11 @@ def aggregate(results: list[dict], labels: list[str], rng: np.random.Generator) 
                     int(np.sum(np.asarray(v) > 0.95))] for k, v in ranks.items()}}
 
 
-def by_variant(results: list[dict], labels: list[str]) -> dict:
+def by_variant(results: list[dict], labels: list[str], kinds: tuple = KINDS) -> dict:
     """Per map kind (L, LS) and region (site, hull): the real maps' mean z^2 against their oracles' and how
     many real maps fall outside their own oracle's 5-95 % range (expected: 5 % each side)."""
     out: dict = {}
-    for short, _ in KINDS:
+    for short, _ in kinds:
         entries = [row[short] for res in results if res["label"] in labels for row in res["rows"]]
         if not entries:
             continue
@@ -369,7 +389,7 @@ def by_variant(results: list[dict], labels: list[str]) -> dict:
     return out
 
 
-def seed_means(results: list[dict], labels: list[str]) -> dict:
+def seed_means(results: list[dict], labels: list[str], kinds: tuple = KINDS) -> dict:
     """The target read as "coverage averaged over the seeds": per path fraction and map kind, the real maps'
     mean over the runs in ``labels`` and the oracle's P(that mean in the band) (independent draws per run)."""
     runs = [r for r in results if r["label"] in labels]
@@ -378,7 +398,7 @@ def seed_means(results: list[dict], labels: list[str]) -> dict:
     rng = np.random.default_rng(11)
     out = {}
     for i, row0 in enumerate(runs[0]["rows"]):
-        for short, _ in KINDS:
+        for short, _ in kinds:
             real = [r["rows"][i][short]["real"]["coverage_site"] for r in runs]
             draws = np.stack([np.asarray(r["rows"][i][short]["draws_coverage_site"]) for r in runs])  # (runs, D)
             pick = draws[np.arange(len(runs))[None, :], rng.integers(0, draws.shape[1], (20000, len(runs)))]
@@ -426,5 +446,75 @@ def main() -> None:
     print(f"wall {summary['wall_s']:.0f} s, load {load0} -> {summary['loadavg_end']}, peak RSS {summary['peak_rss_mb']:.0f} MB")
 
 
+def v7_tables(results: list[dict]) -> list[str]:
+    """Markdown: per map the oracle's site coverage (mean, quantiles, P(in band)), z^2, n_eff, the real figures
+    with their oracle ranks; then within the hull."""
+    lines = [("| site | path | map | oracle coverage mean | q05 / q50 / q95 | P(0.9-0.99) | P(mean of 8 in band) | "
+              "oracle z² | n_eff | real coverage (rank) | real z² (rank) |"), "|---|---|---|---|---|---|---|---|---|---|---|"]
+    hull = [("| site | path | map | oracle hull coverage mean | P(0.9-0.99) | oracle hull z² | real hull coverage (rank) | "
+             "real hull z² (rank) |"), "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        for row in r["rows"]:
+            for short, _ in KINDS:
+                e = row[short]
+                c, re = e["coverage_site"], e["real"]
+                lines.append(f"| {r['label']} | {int(100 * row['fraction'])} % | {short} | {c['mean']:.3f} | {c['q05']:.3f} / "
+                             f"{c['q50']:.3f} / {c['q95']:.3f} | {c['p_in_band']:.2f} | {e['p_mean_of_8_in_band']:.2f} | "
+                             f"{e['z2_site_mean']:.2f} | {e['n_effective_site']:.0f} | {re['coverage_site']:.3f} "
+                             f"({re['coverage_site_oracle_rank']:.2f}) | {re['z2_site']:.2f} ({re['z2_site_oracle_rank']:.2f}) |")
+                h = e["coverage_hull"]
+                hull.append(f"| {r['label']} | {int(100 * row['fraction'])} % ({row['hull_resolution_m']:.1f} m, "
+                            f"{e['n_hull_cells']}) | {short} | {h['mean']:.3f} | {h['p_in_band']:.2f} | {e['z2_hull_mean']:.2f} | "
+                            f"{re['coverage_hull']:.3f} ({re['coverage_hull_oracle_rank']:.2f}) | {re['z2_hull']:.2f} "
+                            f"({re['z2_hull_oracle_rank']:.2f}) |")
+    return lines + [""] + hull
+
+
+def main_v7(with_seeds: bool) -> None:
+    """The oracle for the round-7 maps (attitude-bias model on): the 3 reported runs, optionally the 7 other
+    simulated seeds; then the per-kind aggregates and the 8-seed means as for round 5."""
+    V7_OUT.mkdir(parents=True, exist_ok=True)
+    t0, load0 = time.perf_counter(), os.getloadavg()
+    sites = V7_SITES + (V7_SEED_SITES if with_seeds else ())
+    results = []
+    for label, run_dir in sites:
+        if not (ROOT / run_dir / "metrics.json").exists():
+            print(f"skip {label}: no {run_dir}/metrics.json")
+            continue
+        print(f"{label} ({run_dir})", flush=True)
+        res = run_site(label, run_dir, n_draws=V7_N_DRAWS, out=V7_OUT, check_scalable=False)
+        # the maps with slopes (attitude-bias model on) under the eval's own slope-error process: the
+        # synthesis's tilt (Gauss-Markov in angle, 1 m knots) plus 2.3 deg per sample, in tan at the true slopes
+        att = run_site_attitude(label, run_dir, n_draws=V7_N_DRAWS, out=V7_OUT)
+        for row in res["rows"]:
+            row["LS_att"] = att[str(float(row["fraction"]))]
+        results.append(res)
+    kinds = KINDS
+    rng = np.random.default_rng(2026)
+    agg = {"hef": aggregate(results, ["hef"], rng, kinds), "sg": aggregate(results, ["sg"], rng, kinds),
+           "three_sites": aggregate(results, ["sim", "hef", "sg"], rng, kinds),
+           "by_variant": {"hef": by_variant(results, ["hef"], kinds), "sg": by_variant(results, ["sg"], kinds),
+                          "sim": by_variant(results, ["sim"], kinds)}}
+    sim_labels = ["sim"] + [label for label, _ in V7_SEED_SITES]
+    if with_seeds:
+        agg["sim_8_seeds"] = aggregate(results, sim_labels, rng, kinds)
+        agg["by_variant"]["sim_8_seeds"] = by_variant(results, sim_labels, kinds)
+        agg["sim_8_seed_means"] = seed_means(results, sim_labels, kinds)
+    table = v7_tables(results)
+    print("\n".join(table))
+    print(json.dumps(agg, indent=1))
+    summary = {"n_draws": V7_N_DRAWS, "resolution_m": RESOLUTION_M, "hull_resolution_m": HULL_RESOLUTION_M,
+               "aggregate": agg, "table_markdown": table, "sites": results,
+               "wall_s": time.perf_counter() - t0, "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+               "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    (V7_OUT / "results.json").write_text(json.dumps(summary, indent=1))
+    print(f"wall {summary['wall_s']:.0f} s, load {load0} -> {summary['loadavg_end']}, peak RSS {summary['peak_rss_mb']:.0f} MB")
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if len(sys.argv) > 1 and sys.argv[1] == "v7":
+        main_v7(with_seeds="seeds" in sys.argv[2:])
+    else:
+        main()

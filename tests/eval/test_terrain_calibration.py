@@ -7,6 +7,7 @@ import pytest
 
 from arcticnav.eval import terrain_calibration as tc
 from arcticnav.mapping import SquaredExponential
+from arcticnav.mapping.gp import AttitudeBias
 
 BOUNDS = (0.0, 240.0, 0.0, 36.0)  # a strip: nearly 1-D, the map extrapolates along x
 
@@ -159,3 +160,86 @@ def test_attitude_noise_is_shared_along_the_path():
     assert abs(c) < 0.4  # independent between neighbouring nodes
     with pytest.raises(ValueError):
         tc.attitude_slope_noise(obs, 1.0, white, 0.0, 5, np.random.default_rng(1))
+
+
+# --- round 7: the attitude-bias model (slopes carry u . b(s), b an OU process along the path) ------------------
+
+BIAS = AttitudeBias(0.0175, 20.0)
+
+
+def _path_geometry() -> tc.ObservationGeometry:
+    """Landmarks of ``_geometry`` and 5 m slope nodes along y = 18 m, each the mean of 3 samples 2 m apart in
+    path distance (s = x - 10 m), with their hat weights on 5 m knots (as ``grid_slopes(..., path_m=)``)."""
+    base = _geometry(False)
+    sx = np.arange(20.0, 80.0, 5.0)
+    knots = np.arange(0.0, 85.0, 5.0)
+    w = np.zeros((sx.size, knots.size))
+    for i, s in enumerate(sx - 10.0):
+        for t in (s - 2.0, s, s + 2.0):
+            j = int(t // 5.0)
+            f = t / 5.0 - j
+            w[i, j] += (1.0 - f) / 3.0
+            w[i, j + 1] += f / 3.0
+    return tc.ObservationGeometry(base.elevation_xy, base.elevation_var, np.column_stack([sx, np.full(sx.size, 18.0)]),
+                                  np.full((sx.size, 2), 0.01**2), knots, w)
+
+
+MODEL_ATT = tc.MapModel(MODEL.kernel, mean_prior_std=MODEL.mean_prior_std, attitude_bias=BIAS)
+
+
+def test_attitude_bias_draws_have_the_model_covariance():
+    geo = _path_geometry()
+    _, u = geo.slope_rows()
+    w = geo.path_weight_rows()
+    rows, check = tc.sample_attitude_bias(BIAS, geo.path_knots_m, w, u, 6000, np.random.default_rng(4))
+    want = (u @ u.T) * (w @ BIAS.covariance(geo.path_knots_m) @ w.T)  # G (I_2 (x) Sigma_c) G^T
+    got = rows.T @ rows / rows.shape[0]
+    assert 0.95 < check["bias_knot_std_ratio"] < 1.05
+    assert np.max(np.abs(got - want)) < 0.08 * BIAS.sigma**2
+    k = geo.n_slope_nodes
+    assert np.max(np.abs(got[:k, k:])) < 0.08 * BIAS.sigma**2  # no correlation across axes
+    assert np.corrcoef(rows[:, 0], rows[:, 1])[0, 1] > 0.7  # neighbouring nodes (5 m) share the bias
+
+
+def test_oracle_with_the_attitude_bias_is_calibrated_and_is_terrain_gp():
+    geo = _path_geometry()
+    res = tc.coverage_oracle(geo, MODEL_ATT, BOUNDS, np.random.default_rng(0), n_draws=150, resolution_m=6.0,
+                             hull_resolution_m=3.0, n_checked=2)
+    # the batched posterior (G Sigma_c G^T in the slope block) is TerrainGP(solver="exact", attitude_bias=...)
+    assert res.prior_check["batch_vs_terrain_gp_max_m"] < 1e-6
+    assert res.prior_check["effective_cells_std_vs_terrain_gp_max_rel"] < 1e-6
+    assert 0.85 < res.prior_check["bias_knot_std_ratio"] < 1.15
+    assert 0.8 < float(np.mean(res.z2_site)) < 1.25
+    assert 0.75 < float(np.nanmean(res.z2_hull)) < 1.3
+    assert 0.92 < float(np.mean(res.coverage_site)) < 0.985
+    # the same biased slopes read by the white-noise map: tight within the hull (the bias is read as terrain)
+    _, u = geo.slope_rows()
+    rows, _ = tc.sample_attitude_bias(BIAS, geo.path_knots_m, geo.path_weight_rows(), u, 150, np.random.default_rng(5))
+    var = np.concatenate([geo.slope_var[:, 0], geo.slope_var[:, 1]])
+    noise = rows + np.random.default_rng(6).standard_normal(rows.shape) * np.sqrt(var)
+    white = tc.MapModel(MODEL.kernel, mean_prior_std=MODEL.mean_prior_std)
+    mis = tc.coverage_oracle(geo, white, BOUNDS, np.random.default_rng(0), n_draws=150, resolution_m=6.0,
+                             hull_resolution_m=3.0, n_checked=1, slope_noise=noise)
+    assert float(np.nanmean(mis.z2_hull)) > 1.6
+    # and the bias model with the same slopes is not (its std is wider than the white map's in the hull)
+    assert res.std_hull_median_m > 1.05 * mis.std_hull_median_m
+
+
+def test_attitude_bias_bad_input_raises():
+    geo = _path_geometry()
+    with pytest.raises(ValueError, match="path design"):
+        tc.coverage_oracle(_geometry(True), MODEL_ATT, BOUNDS, np.random.default_rng(0), n_draws=2)
+    with pytest.raises(ValueError, match="path_weights must have shape"):
+        tc.ObservationGeometry(geo.elevation_xy, geo.elevation_var, geo.slope_xy, geo.slope_var, geo.path_knots_m,
+                               geo.path_weights[:, :-1])
+    with pytest.raises(ValueError, match="both path_knots_m"):
+        tc.ObservationGeometry(geo.elevation_xy, geo.elevation_var, geo.slope_xy, geo.slope_var, geo.path_knots_m)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        tc.ObservationGeometry(geo.elevation_xy, geo.elevation_var, geo.slope_xy, geo.slope_var,
+                               geo.path_knots_m[::-1], geo.path_weights)
+    with pytest.raises(ValueError, match="attitude_bias must be"):
+        tc.MapModel(MODEL.kernel, attitude_bias=(0.0175, 20.0))  # type: ignore[arg-type]
+    # landmarks only: the bias model has nothing to act on
+    res = tc.coverage_oracle(geo.without_slopes(), MODEL_ATT, BOUNDS, np.random.default_rng(0), n_draws=3,
+                             resolution_m=12.0, hull_resolution_m=6.0)
+    assert "bias_knot_std_ratio" not in res.prior_check

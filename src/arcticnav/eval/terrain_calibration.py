@@ -16,8 +16,11 @@ variances) and the model the map used (kernel, noise scales, plane prior), it re
    the elevation points and the slope rows; values and derivatives jointly, eqs 57-61 via
    :func:`arcticnav.mapping.gp.covariance`);
 2. draws observations of it with the model's own noise (``elevation_noise_scale * var`` and
-   ``slope_noise_scale * var``);
-3. fits :class:`arcticnav.mapping.TerrainGP` with the same hyperparameters held fixed (no ``optimize``);
+   ``slope_noise_scale * var``; with the round-7 attitude-bias model, ``MapModel.attitude_bias``, the slope
+   rows also carry ``u . b(s)``, the bias's knot values drawn from their OU prior and spread over the rows by
+   the geometry's path weights, :func:`sample_attitude_bias`);
+3. fits :class:`arcticnav.mapping.TerrainGP` with the same hyperparameters (and attitude-bias model) held
+   fixed (no ``optimize``);
 4. scores coverage and mean z^2 as the eval does, over the whole site, within the landmarks' convex hull
    and outside it.
 
@@ -37,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from arcticnav.mapping.gp import (
+    AttitudeBias,
     ElevationObs,
     SlopeObs,
     SquaredExponential,
@@ -65,6 +69,7 @@ __all__ = [
     "eval_geometries",
     "eval_observations",
     "kernel_from_terms",
+    "sample_attitude_bias",
     "sample_prior",
     "summarise",
 ]
@@ -80,12 +85,17 @@ class ObservationGeometry:
     elevation_var : (N,) stated elevation noise variances [m^2] (eq 63's marginal sigma_z^2)
     slope_xy : (K, 2) slope-node positions [m], or None (landmarks-only map)
     slope_var : (K, 2) stated noise variances of (dz/dx, dz/dy) [(m/m)^2], or None
+    path_knots_m : (J,) travelled distances of the attitude-bias knots [m], strictly increasing, or None
+    path_weights : (K, J) each node's mean hat weights on the knots (:attr:`SlopeObs.path_weights`), or None;
+        the slopes' path design, needed by a :class:`MapModel` with ``attitude_bias``
     """
 
     elevation_xy: FloatArray
     elevation_var: FloatArray
     slope_xy: FloatArray | None = None
     slope_var: FloatArray | None = None
+    path_knots_m: FloatArray | None = None
+    path_weights: FloatArray | None = None
 
     def __post_init__(self) -> None:
         xy = np.array(self.elevation_xy, dtype=np.float64)
@@ -111,10 +121,42 @@ class ObservationGeometry:
                 raise ValueError("slope_xy must be finite and slope_var finite and > 0")
             object.__setattr__(self, "slope_xy", sxy)
             object.__setattr__(self, "slope_var", svar)
+        if (self.path_knots_m is None) != (self.path_weights is None):
+            raise ValueError("give both path_knots_m and path_weights (the slopes' path design), or neither")
+        if self.path_knots_m is not None:
+            if self.slope_xy is None:
+                raise ValueError("path_knots_m / path_weights need slope nodes (slope_xy)")
+            knots = np.array(self.path_knots_m, dtype=np.float64).reshape(-1)
+            wts = np.array(self.path_weights, dtype=np.float64)
+            if knots.size < 2 or not np.all(np.isfinite(knots)) or not np.all(np.diff(knots) > 0):
+                raise ValueError("path_knots_m must be >= 2 finite, strictly increasing distances [m]")
+            if wts.shape != (self.slope_xy.shape[0], knots.size):
+                raise ValueError(f"path_weights must have shape ({self.slope_xy.shape[0]}, {knots.size}), got {wts.shape}")
+            if not (np.all(np.isfinite(wts)) and np.all(wts >= 0)):
+                raise ValueError("path_weights must be finite and >= 0 (interpolation weights)")
+            object.__setattr__(self, "path_knots_m", knots)
+            object.__setattr__(self, "path_weights", wts)
 
     def without_slopes(self) -> ObservationGeometry:
         """The same landmarks, no slope nodes (the landmarks-only map)."""
         return ObservationGeometry(self.elevation_xy, self.elevation_var)
+
+    @property
+    def has_path_design(self) -> bool:
+        return self.path_weights is not None
+
+    def path_weight_rows(self) -> FloatArray:
+        """The knot weights of :meth:`slope_rows` (2K, J): the nodes' weights twice (dz/dx rows, dz/dy rows)."""
+        if self.path_weights is None:
+            raise ValueError("this geometry has no path design (path_knots_m, path_weights)")
+        return np.concatenate([self.path_weights, self.path_weights])
+
+    def slope_obs(self, dzdxy: ArrayLike) -> SlopeObs:
+        """The map's :class:`SlopeObs` for node values ``dzdxy`` (K, 2), with the path design if there is one."""
+        if self.slope_xy is None:
+            raise ValueError("this geometry has no slope nodes")
+        path = {} if self.path_weights is None else {"path_knots_m": self.path_knots_m, "path_weights": self.path_weights}
+        return SlopeObs(self.slope_xy, np.asarray(dzdxy, dtype=np.float64), self.slope_var, **path)
 
     @property
     def n_slope_nodes(self) -> int:
@@ -144,12 +186,17 @@ class MapModel:
     mean_prior_std : (offset_std_m, gradient_std)
         The plane's prior std (``TerrainGP.mean_prior_std``); the prior is centred on a zero tilt
         (``mean_prior_gradient = (0, 0)``, the eval's regional gradient prior).
+    attitude_bias : AttitudeBias or None
+        The along-path attitude-error model of the slopes (round 7, ``TerrainGP(attitude_bias=)``): the prior
+        draw adds the bias ``u . b(s)`` to the slope observations and the map marginalises it. Needs a geometry
+        with the slopes' path design (:attr:`ObservationGeometry.path_weights`); ignored without slopes.
     """
 
     kernel: Kernel
     elevation_noise_scale: float = 1.0
     slope_noise_scale: float = 1.0
     mean_prior_std: tuple[float, float] = (100.0, 0.05)
+    attitude_bias: AttitudeBias | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.kernel, (SquaredExponential, SumKernel)):
@@ -163,6 +210,8 @@ class MapModel:
         if len(mp) != 2 or not all(math.isfinite(v) and v > 0 for v in mp):
             raise ValueError(f"mean_prior_std must be (offset_std_m, gradient_std) > 0, got {self.mean_prior_std!r}")
         object.__setattr__(self, "mean_prior_std", mp)
+        if self.attitude_bias is not None and not isinstance(self.attitude_bias, AttitudeBias):
+            raise ValueError(f"attitude_bias must be an AttitudeBias or None, got {type(self.attitude_bias).__name__}")
 
 
 @dataclass(frozen=True)
@@ -219,12 +268,61 @@ def eval_geometries(terrain: object, config: object) -> dict[float, ObservationG
     ``{fraction: geometry with slopes}``; the landmarks-only map uses :meth:`ObservationGeometry.without_slopes`.
     """
     obs, _ = eval_observations(terrain, config)
+    attitude = bool(getattr(config, "attitude_bias_model", False)) and config.slopes.attitude_sigma_deg > 0  # type: ignore[attr-defined]
+    spacing = float(getattr(config, "attitude_knot_spacing_m", 5.0))
     out: dict[float, ObservationGeometry] = {}
     for frac in config.fractions:  # type: ignore[attr-defined]
         elev = obs.elevations(frac, config.selection)  # type: ignore[attr-defined]
-        sl = obs.slopes(frac)  # type: ignore[attr-defined]
-        out[float(frac)] = ObservationGeometry(elev.xy, np.asarray(elev.var), sl.xy, np.asarray(sl.var))
+        sl = (obs.slopes(frac, attitude_model=True, knot_spacing_m=spacing) if attitude  # type: ignore[attr-defined]
+              else obs.slopes(frac))  # type: ignore[attr-defined]
+        out[float(frac)] = ObservationGeometry(elev.xy, np.asarray(elev.var), sl.xy, np.asarray(sl.var),
+                                               sl.path_knots_m, sl.path_weights)
     return out
+
+
+def _active_bias(geometry: ObservationGeometry, model: MapModel) -> AttitudeBias | None:
+    """The model's attitude bias where the geometry has slopes (it then needs their path design), else None."""
+    if model.attitude_bias is None or geometry.n_slope_nodes == 0:
+        return None
+    if not geometry.has_path_design:
+        raise ValueError("MapModel.attitude_bias needs a geometry with the slopes' path design "
+                         "(ObservationGeometry.path_knots_m, path_weights)")
+    return model.attitude_bias
+
+
+def sample_attitude_bias(bias: AttitudeBias, knots_m: ArrayLike, row_weights: ArrayLike, row_u: ArrayLike,
+                         n_draws: int, rng: np.random.Generator) -> tuple[FloatArray, dict]:
+    """Exact draws of the attitude bias on the slope rows: ``u_i . (W_i c_x, W_i c_y)``.
+
+    Per world axis the knot values ``c ~ N(0, Sigma_c)``, ``Sigma_c = bias.covariance(knots)`` (the discrete OU
+    prior, independent across axes); a row along ``u_i`` with knot weights ``W_i`` gets ``u_ix W_i c_x +
+    u_iy W_i c_y``, so the rows' covariance is ``G (I_2 (x) Sigma_c) G^T`` exactly (the map's model).
+
+    Parameters
+    ----------
+    bias : AttitudeBias
+    knots_m : (J,) knot distances [m]
+    row_weights : (R, J) knot weights of the rows (:meth:`ObservationGeometry.path_weight_rows`)
+    row_u : (R, 2) unit directions of the rows
+    n_draws : int >= 1
+    rng : numpy Generator
+
+    Returns
+    -------
+    rows : (n_draws, R) the bias on each row [m/m]
+    check : dict, ``bias_knot_std_ratio``: empirical std of the knot values / ``bias.sigma``
+    """
+    if not isinstance(n_draws, (int, np.integer)) or n_draws < 1:
+        raise ValueError(f"n_draws must be an integer >= 1, got {n_draws!r}")
+    knots = np.asarray(knots_m, dtype=np.float64).reshape(-1)
+    w = np.asarray(row_weights, dtype=np.float64)
+    u = np.asarray(row_u, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != knots.size or u.shape != (w.shape[0], 2):
+        raise ValueError(f"row_weights must be (R, {knots.size}) and row_u (R, 2), got {w.shape}, {u.shape}")
+    chol = np.linalg.cholesky(bias.covariance(knots))
+    c = np.einsum("jk,dka->dja", chol, rng.standard_normal((int(n_draws), knots.size, 2)))  # (D, J, 2)
+    rows = u[None, :, 0] * (c[:, :, 0] @ w.T) + u[None, :, 1] * (c[:, :, 1] @ w.T)
+    return rows, {"bias_knot_std_ratio": float(np.sqrt(np.mean(c**2)) / bias.sigma)}
 
 
 def attitude_slope_noise(
@@ -398,10 +496,12 @@ def sample_prior(
     return values, slopes, check
 
 
-def _gp(model: MapModel, solver: str, domain: tuple[float, float, float, float], max_basis: int) -> TerrainGP:
+def _gp(model: MapModel, solver: str, domain: tuple[float, float, float, float], max_basis: int,
+        bias: AttitudeBias | None = None) -> TerrainGP:
     return TerrainGP(model.kernel, mean="plane", solver=solver, domain=domain,
                      elevation_noise_scale=model.elevation_noise_scale, slope_noise_scale=model.slope_noise_scale,
-                     mean_prior_std=model.mean_prior_std, mean_prior_gradient=(0.0, 0.0), max_basis=max_basis)
+                     mean_prior_std=model.mean_prior_std, mean_prior_gradient=(0.0, 0.0), max_basis=max_basis,
+                     attitude_bias=bias)
 
 
 def _exact_system(geometry: ObservationGeometry, model: MapModel, cells: FloatArray, jitter: float = 1e-8
@@ -409,7 +509,9 @@ def _exact_system(geometry: ObservationGeometry, model: MapModel, cells: FloatAr
     """The exact map's linear system: Cholesky factor of the observations' covariance, the cells'
     cross-covariance to them and the cells' mean basis ``h(x)`` and prior variances, all with the marginalised
     plane (Rasmussen & Williams 2006, sec. 2.7): ``y ~ N(H b, K + H B H^T + N)``, ``h = (1, x - x0, y - y0)``
-    on value rows, ``(0, u)`` on slope rows, ``x0`` the mean of all row positions (as :class:`TerrainGP`)."""
+    on value rows, ``(0, u)`` on slope rows, ``x0`` the mean of all row positions (as :class:`TerrainGP`).
+    With the model's attitude bias the slope block carries ``G (I_2 (x) Sigma_c) G^T`` too (round 7): row i, j
+    ``(u_i . u_j) W_i Sigma_c W_j^T`` (the bias is noise: the cells' cross-covariance does not see it)."""
     sxy, su = geometry.slope_rows()
     xe, ve = geometry.elevation_xy, geometry.elevation_var
     n_e, n_d = xe.shape[0], sxy.shape[0]
@@ -427,6 +529,10 @@ def _exact_system(geometry: ObservationGeometry, model: MapModel, cells: FloatAr
         var_d = np.concatenate([geometry.slope_var[:, 0], geometry.slope_var[:, 1]])  # type: ignore[index]
         k_ed = covariance(kern, xe, sxy, direction_b=su)
         k_dd = covariance(kern, sxy, sxy, direction_a=su, direction_b=su)
+        bias = _active_bias(geometry, model)
+        if bias is not None:
+            w = geometry.path_weight_rows()
+            k_dd = k_dd + (su @ su.T) * (w @ bias.covariance(geometry.path_knots_m) @ w.T)
         k = np.block([[k_ee, k_ed], [k_ed.T, k_dd]])
         noise = np.concatenate([model.elevation_noise_scale * ve + jitter * kern.variance,
                                 model.slope_noise_scale * var_d + jitter * kern.slope_variance])
@@ -527,7 +633,8 @@ def coverage_oracle(
     slope_noise : (n_draws, 2K) array_like, optional
         The slope errors to add, in :meth:`SlopeObs.rows` order, instead of white noise of the model's
         variance (e.g. :func:`attitude_slope_noise`: the eval's correlated attitude error; the map still
-        assumes the white model: a misspecification test).
+        assumes the white model: a misspecification test). It is the whole slope error: with it the model's
+        attitude bias is not drawn (the map still marginalises it).
 
     Returns
     -------
@@ -555,9 +662,16 @@ def coverage_oracle(
     z_true = values[:, cells.shape[0]:]
     z_obs = z_true + rng.standard_normal(z_true.shape) * np.sqrt(model.elevation_noise_scale * geometry.elevation_var)
     k = geometry.n_slope_nodes
+    bias = _active_bias(geometry, model)
     s_obs = np.zeros((n_draws, 0))
     if k:
         var_rows = np.concatenate([geometry.slope_var[:, 0], geometry.slope_var[:, 1]])  # type: ignore[index]
+        if bias is not None and slope_noise is None:
+            b_rows, bcheck = sample_attitude_bias(bias, geometry.path_knots_m, geometry.path_weight_rows(), su,  # type: ignore[arg-type]
+                                                  int(n_draws), rng)
+            slopes = slopes + b_rows  # the observed rows carry the bias; the truth (values) does not
+            check.update(bcheck)
+            check["bias_row_variance_ratio"] = float(np.mean(np.var(b_rows, axis=0)) / bias.sigma**2)
         if slope_noise is None:
             s_obs = slopes + rng.standard_normal(slopes.shape) * np.sqrt(model.slope_noise_scale * var_rows)
         else:
@@ -569,15 +683,14 @@ def coverage_oracle(
 
     def observations(d: int) -> tuple[ElevationObs, SlopeObs | None]:
         elev = ElevationObs(geometry.elevation_xy, z_obs[d], geometry.elevation_var)
-        sl = None if not k else SlopeObs(geometry.slope_xy, np.column_stack([s_obs[d, :k], s_obs[d, k:]]),
-                                         geometry.slope_var)
+        sl = None if not k else geometry.slope_obs(np.column_stack([s_obs[d, :k], s_obs[d, k:]]))
         return elev, sl
 
     means = _posterior_means(geometry, model, cells, z_obs, s_obs)
     std0 = None
     worst = 0.0
     for d in range(max(1, min(n_checked, n_draws))):
-        gp = _gp(model, "exact", b, max_basis).fit(*observations(d))
+        gp = _gp(model, "exact", b, max_basis, bias).fit(*observations(d))
         m, s = gp.predict(cells, return_std=True)
         if std0 is None:
             std0 = np.asarray(s)
@@ -587,7 +700,7 @@ def coverage_oracle(
     assert std0 is not None
     check["batch_vs_terrain_gp_max_m"] = worst
     if check_scalable:
-        gps = _gp(model, "scalable", b, max_basis).fit(*observations(0))
+        gps = _gp(model, "scalable", b, max_basis, bias).fit(*observations(0))
         ms, ss = gps.predict(cells, return_std=True)
         ratio = np.asarray(ss) / std0
         check["scalable_std_ratio_q05_q50_q95"] = [float(v) for v in np.percentile(ratio, [5, 50, 95])]
