@@ -292,3 +292,42 @@ def test_attitude_model_slopes_carry_the_path_design_and_the_white_share():
     assert bias.sigma == pytest.approx(np.tan(np.radians(1.0))) and bias.corr_m == 20.0
     assert _attitude_bias(cfg, diag) is None
     assert _attitude_bias(TerrainEvalConfig(attitude_bias_model=False), model) is None
+
+
+def test_fitted_tilt_prior_is_centred_on_the_regional_windows_and_off_by_default():
+    from arcticnav.eval.terrain import TerrainEvalConfig, hyperprior_for
+
+    regional = {"variance_m2": 430.0, "lengthscale_m": 91.0, "gradient_rms": 0.2, "gradient_std": 0.18,
+                "variance_factor": 3.2}
+    assert hyperprior_for(TerrainEvalConfig(), regional).mean_gradient_std is None
+    tilt = hyperprior_for(TerrainEvalConfig(fit_gradient_prior=True, gradient_prior_factor=2.5), regional)
+    assert tilt.mean_gradient_std.median == 0.18 and tilt.mean_gradient_std.factor == 2.5
+    # no regional windows, or a vague plane prior: nothing to centre it on
+    assert hyperprior_for(TerrainEvalConfig(fit_gradient_prior=True), None).mean_gradient_std is None
+    off = TerrainEvalConfig(fit_gradient_prior=True, regional_gradient_prior=False)
+    assert hyperprior_for(off, regional).mean_gradient_std is None
+
+
+def test_landmarks_rescale_a_too_large_tilt_prior():
+    """A gently tilted site (0.03 m/m) with a regional tilt prior of 0.3 m/m: the fit moves the map's tilt
+    prior std below the centre; holding a value builds the map with it."""
+    from arcticnav.eval.terrain import TerrainEvalConfig, _fit_gp
+
+    cfg = TerrainEvalConfig(fit_gradient_prior=True)
+    path = s_path(BOUNDS)
+    obs = synthesise_observations(_Tilted(0.03, -0.01), path, BOUNDS, np.random.default_rng(0))
+    elev = obs.elevations(0.5, cfg.selection)
+    regional = {"variance_m2": 4.0, "lengthscale_m": 50.0, "gradient_rms": 0.3}
+    lo, hi = elev.xy.min(0) - 50.0, elev.xy.max(0) + 50.0
+    box = (lo[0], hi[0], lo[1], hi[1])
+    gp, _ = _fit_gp(cfg, box, elev, None, regional)
+    assert 0.3 / 3.0**3 < gp.mean_prior_std[1] < 0.2
+    # the posterior mean of g^2 (Laplace) is wider than its mode
+    post, _ = _fit_gp(TerrainEvalConfig(fit_gradient_prior=True, gradient_prior_posterior_mean=True), box, elev,
+                      None, regional)
+    assert post.mean_prior_std[1] > 1.05 * gp.mean_prior_std[1]
+    held, _ = _fit_gp(TerrainEvalConfig(fit_gradient_prior=True, optimize=False), box, elev, None, regional,
+                      gradient_std=0.05)
+    assert held.mean_prior_std[1] == 0.05
+    plain, _ = _fit_gp(TerrainEvalConfig(optimize=False), box, elev, None, regional)
+    assert plain.mean_prior_std[1] == 0.3

@@ -24,7 +24,9 @@ the regional prior's); the landmarks-only fit rescales the regional variance and
 holds that value. The mean plane is marginalised (``TerrainGP.mean_prior_std``), its gradient with the
 prior ``N(0, gradient_std^2)`` of the same regional windows (their tilts' RMS by default;
 ``gradient_prior_statistic``), in the map and in the fit's likelihood alike, so its uncertainty is part of
-the std that the coverage figures score.
+the std that the coverage figures score. With ``fit_gradient_prior`` (round 8, off by default) the
+landmarks-only fit also rescales that std within a log-normal prior at the windows' value, and the map
+with slopes holds it.
 
 This module does file I/O and plotting (it is ``eval/``); the mapping core does neither.
 """
@@ -453,6 +455,19 @@ class TerrainEvalConfig:
     #: node noise ``var (rho + (1 - rho) / n)`` (rounds 1-6)
     attitude_bias_model: bool = True
     attitude_knot_spacing_m: float = 5.0
+    #: round 8: with the regional gradient prior and ``hyperprior``: fit the plane-tilt prior's std by MAP too
+    #: (``fit_hyperparameters(fit_mean_gradient_std=True)``), within a log-normal prior at the regional
+    #: windows' value (``regional_prior(...)["gradient_std"]``) of factor ``gradient_prior_factor``; the
+    #: landmarks rescale it as they rescale the regional variance. False: hold it at the regional value
+    fit_gradient_prior: bool = False
+    gradient_prior_factor: float = 3.0
+    #: the map with slopes holds the tilt prior's std that the landmarks-only fit found (as the regional
+    #: variance, ``regional_variance_from_landmarks``); False: the slopes' fit rescales it too
+    gradient_prior_from_landmarks: bool = True
+    #: with ``fit_gradient_prior``: the map uses ``g exp(s^2)``, the root of the Laplace posterior mean of
+    #: ``g^2`` (s: the posterior std of log g about the MAP fit), not the mode g (which a few landmarks that
+    #: see one draw of the tilt bias low)
+    gradient_prior_posterior_mean: bool = False
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     #: 1-sigma <= 5 m as in the thesis; no initial-range test: the SLAM archive at 0.07 landmarks per metre has
@@ -617,7 +632,16 @@ def hyperprior_for(cfg: TerrainEvalConfig, regional: dict | None = None):
         variances.append(LogNormal(regional["variance_m2"], f) if cfg.fit_regional_variance else None)
         lengthscales.append(None)
     noise = None if cfg.noise_scale_prior_factor is None else LogNormal(1.0, cfg.noise_scale_prior_factor)
-    return Hyperprior(tuple(variances), tuple(lengthscales), noise, noise)
+    tilt = None
+    if _fits_gradient_prior(cfg, regional):
+        tilt = LogNormal(float(regional.get("gradient_std", regional["gradient_rms"])), cfg.gradient_prior_factor)
+    return Hyperprior(tuple(variances), tuple(lengthscales), noise, noise, tilt)
+
+
+def _fits_gradient_prior(cfg: TerrainEvalConfig, regional: dict | None) -> bool:
+    """Whether the MAP fit rescales the plane-tilt prior's std (round 8): it needs the regional tilt prior."""
+    return (cfg.fit_gradient_prior and cfg.hyperprior and regional is not None and cfg.regional_gradient_prior
+            and cfg.mean == "plane" and cfg.mean_prior_std is not None)
 
 
 def _min_lengthscale(cfg: TerrainEvalConfig, bounds, regional: dict | None) -> float:
@@ -644,9 +668,11 @@ def _attitude_bias(cfg: TerrainEvalConfig, slopes: SlopeObs | None) -> AttitudeB
 
 
 def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None,
-            regional: dict | None = None, regional_variance_m2: float | None = None) -> tuple[TerrainGP, float]:
+            regional: dict | None = None, regional_variance_m2: float | None = None,
+            gradient_std: float | None = None) -> tuple[TerrainGP, float]:
     """Fit the hyperparameters (MAP or eq 75) and build the map; ``regional_variance_m2`` holds the regional
-    term at that variance (e.g. the landmarks-only fit's) instead of fitting it."""
+    term at that variance (e.g. the landmarks-only fit's) instead of fitting it, ``gradient_std`` the plane
+    tilt prior's std [m/m] (with ``cfg.fit_gradient_prior``; the map's ``mean_prior_std[1]``)."""
     from arcticnav.mapping.hyperparameters import fit_hyperparameters
 
     t0 = time.perf_counter()
@@ -664,6 +690,9 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
         fixed_v = (False,) * (n - 1) + (not fit_regional,)
         if cfg.regional_gradient_prior and cfg.mean == "plane" and prior_std is not None:
             prior_std, centre = (prior_std[0], regional.get("gradient_std", regional["gradient_rms"])), (0.0, 0.0)
+    fit_tilt = _fits_gradient_prior(cfg, regional) and gradient_std is None
+    if _fits_gradient_prior(cfg, regional) and gradient_std is not None:
+        prior_std = (prior_std[0], float(gradient_std))
 
     bias = _attitude_bias(cfg, slopes)
 
@@ -687,12 +716,19 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
                                       fixed_lengthscales=fixed_l, fixed_variances=fixed_v,
                                       hyperprior=hyperprior, max_iter=cfg.fit_max_iter,
                                       lengthscale_bounds_m=(_min_lengthscale(cfg, bounds, regional), 5000.0),
-                                      laplace=cfg.variance_posterior_mean and k == refits,
-                                      attitude_bias=bias)
+                                      laplace=(cfg.variance_posterior_mean
+                                               or (fit_tilt and cfg.gradient_prior_posterior_mean)) and k == refits,
+                                      attitude_bias=bias, fit_mean_gradient_std=fit_tilt and marginal)
             kernel, se, sd = res.kernel, res.elevation_noise_scale, max(res.slope_noise_scale,
                                                                          cfg.min_slope_noise_scale)
-            if res.log_std is not None:
+            if res.log_std is not None and cfg.variance_posterior_mean:
                 kernel = res.posterior_mean_kernel()
+            if res.mean_gradient_std is not None:
+                g = res.mean_gradient_std
+                sg = res.mean_gradient_log_std
+                if cfg.gradient_prior_posterior_mean and sg is not None and math.isfinite(sg):
+                    g *= math.exp(sg * sg)
+                prior_std = (prior_std[0], g)
     return build(kernel, se, sd), time.perf_counter() - t0
 
 
@@ -758,7 +794,10 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
         held = None
         if regional is not None and cfg.hyperprior and cfg.fit_regional_variance and cfg.regional_variance_from_landmarks:
             held = gp_l.kernel_.parts[-1].variance
-        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes, regional, held)
+        held_tilt = None
+        if _fits_gradient_prior(cfg, regional) and cfg.gradient_prior_from_landmarks:
+            held_tilt = gp_l.mean_prior_std[1]
+        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes, regional, held, held_tilt)
         g_l = gp_l.predict_grid(bounds, cfg.resolution_m)
         g_ls = gp_ls.predict_grid(bounds, cfg.resolution_m)
         row = {"fraction": frac, "n_landmarks": len(elev), "n_slope_nodes": len(slopes),
@@ -780,6 +819,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
                 "median_std_hull_m": float(np.median(grid.std[hull_mask])),
                 "median_std_outside_hull_m": float(np.median(grid.std[~hull_mask])),
                 "kernel": _kernel_summary(gp.kernel_),
+                "mean_prior_std": None if gp.mean_prior_std is None else list(gp.mean_prior_std),
                 "elevation_noise_scale": gp.elevation_noise_scale_, "slope_noise_scale": gp.slope_noise_scale_,
                 "lml": gp.log_marginal_likelihood(), "fit_s": secs,
                 "attitude_bias": None if gp.attitude_bias is None else asdict(gp.attitude_bias),
