@@ -343,8 +343,9 @@ def build_map(
             cfg = cfg.model_copy(update={"attitude_sigma": float(np.tan(np.radians(attitude_sigma_deg))),
                                          "attitude_corr_m": attitude_corr_m})
         cfg = MappingConfig.model_validate(cfg.model_dump())  # re-validate the overrides
-        grid, _info = build(read_elevations(elevations), read_slopes(slopes) if slopes is not None else None,
-                            bounds, config=cfg)
+        slope_obs = (None if slopes is None else
+                     read_slopes(slopes, path_design=cfg.attitude_sigma is not None))  # the design only when used
+        grid, _info = build(read_elevations(elevations), slope_obs, bounds, config=cfg)
         mean, std = np.asarray(grid.mean), np.asarray(grid.std)
         write_map_tif(out, mean, std, bounds=bounds, resolution_m=resolution,
                       origin=GeodeticOrigin(origin_lat, origin_lon, origin_alt))

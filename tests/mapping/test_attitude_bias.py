@@ -70,7 +70,8 @@ def test_bias_covariance_is_the_ou_formula():
     xy = np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 5.0]])
     path = np.array([0.0, 5.0, 10.0, 30.0])
     sl = grid_slopes(xy, np.zeros((4, 2)), 1e-4, path_m=path, spacing_m=5.0, radius_m=1.0)
-    assert np.allclose(sl.path_knots_m, np.arange(0.0, 35.0, 5.0))
+    # multiples of 5 m next to the samples (15 and 20 carry no sample: round-7 review drops such knots)
+    assert np.allclose(sl.path_knots_m, [0.0, 5.0, 10.0, 15.0, 25.0, 30.0])
     elev = ElevationObs(np.array([[50.0, 50.0]]), np.array([0.0]), 1.0)
     design = _design(elev, sl)
     cols = _bias_columns(design, BIAS)
@@ -335,3 +336,109 @@ def _draws(rng, lc, lb, q, xy_e, tmpl, k, z2):
             gp = TerrainGP(k, solver="exact", mean="constant", attitude_bias=bias).fit(elevations=el, slopes=sl)
             m, sd = gp.predict(q)
             z2[name].append(float(np.mean(((m - fq) / sd) ** 2)))
+
+
+# ------------------------------------------------------------------------------------------ review (round 7)
+
+
+def test_knots_only_where_the_path_has_slopes():
+    # two short runs 50 km apart in travelled distance (a long transit without slopes): the knots cover the
+    # sampled stretches only, not the 10,000 knots of the gap (the OU prior on the kept knots is the exact
+    # marginal, so the model is the same)
+    rng = np.random.default_rng(4)
+    pxy, noisy, s = _straight_run(rng, n=300)
+    s2 = s.copy()
+    s2[150:] += 50_000.0
+    sl = grid_slopes(pxy, noisy, 0.04**2, path_m=s2)
+    assert sl.path_knots_m.size < 60
+    assert np.allclose(sl.path_weights.sum(1), 1.0)
+    assert np.all(sl.path_weights.sum(0) > 0)  # every knot carries weight
+    from arcticnav.mapping.observations import slope_path_design
+
+    knots, w = slope_path_design(np.array([0.0, 2.5, 1e6, 1e6 + 7.5]))
+    assert knots.size <= 6 and w.shape == (4, knots.size)
+    np.testing.assert_allclose(w @ knots, [0.0, 2.5, 1e6, 1e6 + 7.5])  # hat weights reproduce s
+    # the same fit as the full knot grid: dropping knots without weight is exact
+    dense_knots = np.arange(0.0, 1e6 + 10.1, 5.0)
+    idx = np.searchsorted(dense_knots, knots)
+    assert np.allclose(dense_knots[idx], knots)
+
+
+def test_dropping_unused_knots_leaves_the_fit_unchanged():
+    elev, slopes = _small_problem(seed=5)
+    k = slopes.path_knots_m.size
+    # pad the design with knots that carry no weight (as the old full grid over a gap did)
+    knots = np.concatenate([slopes.path_knots_m, slopes.path_knots_m[-1] + 5.0 * np.arange(1, 40)])
+    w = np.zeros((len(slopes), knots.size))
+    w[:, :k] = slopes.path_weights
+    padded = SlopeObs(slopes.xy, slopes.dzdxy, slopes.var, path_knots_m=knots, path_weights=w)
+    q = np.array([[20.0, 40.0], [60.0, 42.0]])
+    out = []
+    for sl in (slopes, padded):
+        gp = TerrainGP(SquaredExponential(8.0, 14.0), solver="exact", attitude_bias=BIAS).fit(
+            elevations=elev, slopes=sl)
+        out.append((*gp.predict(q), gp.log_marginal_likelihood()))
+    np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-8)
+    np.testing.assert_allclose(out[0][1], out[1][1], atol=1e-8)
+    assert out[0][2] == pytest.approx(out[1][2], abs=1e-6)
+
+
+def _long_run_fit(solver, bias, length_m=1000.0):
+    rng = np.random.default_rng(6)
+    pxy, noisy, s = _straight_run(rng, length_m=length_m, n=int(2 * length_m))
+    slopes = grid_slopes(pxy, noisy, 0.04**2, path_m=s)
+    xy_e = np.column_stack([rng.uniform(0.0, length_m, 20), rng.uniform(30.0, 50.0, 20)])
+    elev = ElevationObs(xy_e, _f(*xy_e.T), 0.25)
+    return TerrainGP(SquaredExponential(8.0, 14.0), solver=solver, attitude_bias=bias).fit(
+        elevations=elev, slopes=slopes)
+
+
+@pytest.mark.parametrize("solver", ["scalable", "exact"])
+def test_grid_prediction_memory_does_not_grow_with_cells_times_knots(solver):
+    # 200 knots (405 marginalised columns) and 50,000 cells: a dense (cells, columns) basis would be 160 MB
+    # per copy; the model's grid prediction must stay within a few tens of MB of the model-off one
+    import tracemalloc
+
+    peaks = {}
+    for name, bias in (("off", None), ("on", BIAS)):
+        gp = _long_run_fit(solver, bias)
+        bounds = (0.0, 1000.0, -60.0, 140.0) if solver == "scalable" else (0.0, 1000.0, 0.0, 80.0)
+        res = 4.0 if solver == "scalable" else 2.5
+        tracemalloc.start()
+        grid = gp.predict_grid(bounds, res)
+        peaks[name] = tracemalloc.get_traced_memory()[1] / 1e6
+        tracemalloc.stop()
+        assert np.all(np.isfinite(grid.std)) and np.all(grid.std > 0)
+        peaks[name + "_cells"] = grid.mean.size
+    assert peaks["on"] < peaks["off"] + 30.0, peaks
+
+
+@pytest.mark.parametrize("solver", ["scalable", "exact"])
+def test_grid_and_point_predictions_agree_with_the_bias(solver):
+    # the blocked grid path and the chunked point path (both skip the bias's zero query columns) give the
+    # same mean and std, inside the basis box and outside it
+    elev, slopes = _small_problem(seed=8)
+    gp = TerrainGP(SquaredExponential(8.0, 14.0), solver=solver, domain=(-20, 130, 0, 90),
+                   attitude_bias=BIAS).fit(elevations=elev, slopes=slopes)
+    grid = gp.predict_grid((-200.0, 300.0, -100.0, 200.0), 10.0)
+    xx, yy = np.meshgrid(grid.x, grid.y)
+    m, s = gp.predict(np.column_stack([xx.ravel(), yy.ravel()]))
+    np.testing.assert_allclose(grid.mean.ravel(), m, atol=1e-8)
+    np.testing.assert_allclose(grid.std.ravel(), s, rtol=1e-8, atol=1e-10)
+    assert np.all(np.isfinite(s)) and s.min() > 0 and s.max() > 10 * s.min()
+
+
+def test_blocked_projection_equals_the_per_column_loop():
+    from arcticnav.mapping.gp import HilbertBasis, _hilbert_project
+
+    rng = np.random.default_rng(9)
+    basis = HilbertBasis.for_region((0.0, 60.0, 0.0, 40.0), 10.0)
+    nodes = np.array([[x, y] for x in np.arange(0.0, 61.0, 5.0) for y in np.arange(0.0, 41.0, 5.0)])
+    u = rng.normal(size=(nodes.shape[0], 2))
+    cols = rng.normal(size=(nodes.shape[0], 30))
+    var = rng.uniform(0.5, 2.0, nodes.shape[0])
+    for uu in (None, u):
+        blocked = _hilbert_project(basis, nodes, uu, cols, var)
+        loop = np.column_stack([_hilbert_project(basis, nodes, uu, cols[:, k:k + 1], var)[:, 0]
+                                for k in range(30)])
+        np.testing.assert_allclose(blocked, loop, rtol=1e-10, atol=1e-10 * np.abs(loop).max())

@@ -98,3 +98,16 @@ def test_non_finite_path_distance_is_rejected(tmp_path):
             "path_m": [0.0, np.nan]}
     with pytest.raises(ValueError, match="path_m"):
         read_slopes(write_columns(tmp_path / "n.csv", cols))
+
+
+def test_path_design_can_be_skipped(tmp_path):
+    # the dense (N, K) design costs N x K x 8 bytes (1M rows over a 10 km path: 16 GB); a caller without
+    # the attitude model can read a file that has a path_m column without building it
+    s = np.linspace(0.0, 500.0, 40)
+    cols = {"x_m": s, "y_m": np.zeros(40), "dzdx": np.zeros(40), "dzdy": np.zeros(40),
+            "var": np.full(40, 1e-3), "path_m": s}
+    path = write_columns(tmp_path / "p.csv", cols)
+    plain = read_slopes(path, path_design=False)
+    assert plain.path_weights is None and plain.path_knots_m is None
+    np.testing.assert_array_equal(plain.dzdxy, read_slopes(path).dzdxy)
+    assert read_slopes(path).path_weights.shape == (40, 80)  # 12.8 m apart: two knots of their own each

@@ -102,17 +102,18 @@ def read_elevations(path: str | Path) -> ElevationObs:
     return ElevationObs(np.column_stack([c["x_m"], c["y_m"]]), c["z_m"], c["var_m2"])
 
 
-def read_slopes(path: str | Path, *, knot_spacing_m: float = 5.0) -> SlopeObs:
+def read_slopes(path: str | Path, *, knot_spacing_m: float = 5.0, path_design: bool = True) -> SlopeObs:
     """Slope observations (``x_m,y_m,dzdx,dzdy,var``) from a CSV or Parquet file.
 
     An optional ``path_m`` column (the rover's travelled odometry distance when each slope was observed)
     gives the observations the along-path attitude-bias design (knots every ``knot_spacing_m``;
     :func:`arcticnav.mapping.observations.slope_path_design`), which ``MappingConfig.attitude_sigma``
-    uses.
+    uses. The design is dense, N rows x K knots x 8 bytes (100,000 rows over a 10 km path: 1.6 GB):
+    ``path_design=False`` skips it (and the column) when the attitude model is off.
     """
-    c = read_columns(path, SLOPE_COLUMNS, optional=(SLOPE_PATH_COLUMN,))
+    c = read_columns(path, SLOPE_COLUMNS, optional=(SLOPE_PATH_COLUMN,) if path_design else ())
     design = {}
-    if SLOPE_PATH_COLUMN in c:
+    if path_design and SLOPE_PATH_COLUMN in c:
         knots, weights = slope_path_design(c[SLOPE_PATH_COLUMN], knot_spacing_m=knot_spacing_m)
         design = {"path_knots_m": knots, "path_weights": weights}
     return SlopeObs(np.column_stack([c["x_m"], c["y_m"]]), np.column_stack([c["dzdx"], c["dzdy"]]), c["var"],

@@ -928,8 +928,15 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
     design, kernel = post.design, post.kernel
     q = xq.shape[0]
     mean = post.mean(xq)
-    h_q = _query_basis(post.mean, post.prior, xq)
-    mean += h_q @ post.delta_beta  # the marginalised mean's share: h^T B H^T alpha
+    nm = post.prior.n_mean  # with the attitude bias only the mean surface's columns are nonzero at queries
+    if post.prior.n_bias == 0:
+        h_q = _query_basis(post.mean, post.prior, xq)
+    else:
+        h_q = post.mean.value_basis(xq)[:, :nm]
+    if post.prior.n_bias == 0:
+        mean += h_q @ post.delta_beta  # the marginalised mean's share: h^T B H^T alpha
+    else:
+        mean += h_q @ post.delta_beta[:nm]
     std = np.empty(q) if return_std else None
     xy_obs = np.concatenate([design.xy_e, design.xy_d])
     radius = kernel.max_lengthscale * math.sqrt(2.0 * KERNEL_EXP_CLAMP)
@@ -946,10 +953,13 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
             kq, idx = _cross_cov(kernel, design, pts)
             mean[sel_q] += kq @ post.alpha
             hq = h_q[sel_q]
-            if post.prior.n:
-                kq += (hq * post.prior.var) @ post.h_obs.T
+            pv, ho = post.prior.var, post.h_obs
+            if post.prior.n_bias:
+                pv, ho = pv[:nm], ho[:, :nm]
+            if pv.size:
+                kq += (hq * pv) @ ho.T
             v = _forward_solve(post.chol, kq.T)
-            var = kernel.variance + (hq**2) @ post.prior.var - np.einsum("ij,ij->j", v, v)
+            var = kernel.variance + (hq**2) @ pv - np.einsum("ij,ij->j", v, v)
             std[sel_q] = np.sqrt(np.maximum(var, 0.0))
         else:
             if not near.any():
@@ -1196,6 +1206,32 @@ def _hilbert_stats(basis: HilbertBasis, xy: FloatArray, u: FloatArray | None, y:
     return _HilbertStats(gram, rhs, yy, logdet, n)
 
 
+#: above this many right-hand sides :func:`_hilbert_project` works on blocks of columns (the mean's <= 3
+#: keep the per-column loop, bit for bit)
+_MANY_COLUMNS = 8
+
+
+def _project_tensor_blocks(out: FloatArray, pairs: list, ix: NDArray[np.intp], iy: NDArray[np.intp],
+                           nx: int, ny: int, cols: FloatArray) -> None:
+    """``out += sum_pairs fa^T G_k fb`` for every column k, on blocks of columns (bounded memory).
+
+    ``G_k`` (nx, ny) accumulates ``w cols[:, k]`` at the rows' grid indices ``(ix, iy)``.
+    """
+    p = cols.shape[1]
+    lin = ix * ny + iy
+    step = max(1, int(4e6 // max(nx * ny, 1)))
+    for (fa, fb), wk in pairs:
+        mx, my = fa.shape[1], fb.shape[1]
+        wc = wk[:, None] * cols
+        for k0 in range(0, p, step):
+            k1 = min(k0 + step, p)
+            g = np.zeros((nx * ny, k1 - k0))
+            np.add.at(g, lin, wc[:, k0:k1])
+            t1 = np.tensordot(fa, g.reshape(nx, ny, k1 - k0), axes=([0], [0]))  # (mx, ny, pk)
+            t2 = np.tensordot(t1, fb, axes=([1], [0]))  # (mx, pk, my)
+            out[:, k0:k1] += t2.transpose(0, 2, 1).reshape(mx * my, k1 - k0)
+
+
 def _hilbert_project(basis: HilbertBasis, xy: FloatArray, u: FloatArray | None, cols: FloatArray,
                      var: FloatArray, chunk: int = 4096) -> FloatArray:
     """``Phi^T D^-1 Y`` for several right-hand sides ``Y`` (n, p) of value or derivative rows: (M, p).
@@ -1217,6 +1253,9 @@ def _hilbert_project(basis: HilbertBasis, xy: FloatArray, u: FloatArray | None, 
         else:
             dx, dy = basis.phi(0, ux, derivative=True), basis.phi(1, uy, derivative=True)
             pairs = [((dx, py), w * u[:, 0]), ((px, dy), w * u[:, 1])]
+        if p > _MANY_COLUMNS:  # the attitude bias's hundreds of columns: blocks of columns at once
+            _project_tensor_blocks(out, pairs, ix, iy, ux.size, uy.size, cols)
+            return out
         for (fa, fb), wk in pairs:
             for k in range(p):
                 g = np.zeros((ux.size, uy.size))
@@ -1342,6 +1381,8 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
     mean = post.mean(xq)
     p = post.prior.n
     many = post.prior.n_bias > 0
+    if many:
+        return _hilbert_predict_bias(post, xq, return_std, cov_w, chunk)
     hm = _query_basis(post.mean, post.prior, xq)
     mean += hm @ post.delta_beta
     var = np.full(xq.shape[0], kernel.variance) if return_std else None
@@ -1365,6 +1406,61 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
     return mean, std
 
 
+def _hilbert_predict_bias(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
+                          cov_w: FloatArray | None, chunk: int) -> tuple[FloatArray, FloatArray | None]:
+    """:func:`_hilbert_predict` with the attitude-bias columns, in bounded memory and time.
+
+    A prediction row's bias columns are zero, so only the mean surface's few columns enter
+    ``h^T delta`` and the prior-side ``h^T Sigma h``; ``R = h - E^T phi`` (all columns) is formed per chunk.
+    """
+    basis, kernel = post.basis, post.kernel
+    nm = post.prior.n_mean
+    hm = post.mean.value_basis(xq)[:, :nm]  # (Q, n_mean): the bias part of the query basis is zero
+    mean = post.mean(xq) + hm @ post.delta_beta[:nm]
+    var = None
+    if return_std:
+        var = kernel.variance + _quad_rows(hm, post.beta_cov[:nm, :nm], False)
+        if cov_w is None:
+            cov_w = _hilbert_covariance_of_weights(post)
+    inside = np.flatnonzero(basis.contains(xq))
+    chunk = max(1, min(chunk, int(1e6 // max(post.prior.n, 1))))
+    for c0 in range(0, inside.size, chunk):
+        idx = inside[c0:c0 + chunk]
+        h = _design_rows(basis, xq[idx], None)
+        mean[idx] += h @ post.weights
+        if return_std:
+            posterior = np.einsum("ij,ij->i", h @ cov_w, h)
+            var[idx] = posterior + truncation_variance(basis, kernel, xq[idx, 0], xq[idx, 1])
+            r = -(h @ post.e_mat)
+            r[:, :nm] += hm[idx]
+            var[idx] += _quad_rows(r, post.beta_cov, True)
+    std = None if var is None else np.sqrt(np.maximum(var, 0.0))
+    return mean, std
+
+
+def _hilbert_grid_bias_var(post: _HilbertPosterior, x: FloatArray, y: FloatArray, px: FloatArray,
+                           py: FloatArray, hm: FloatArray) -> FloatArray:
+    """``R^T Sigma R`` on the grid (ny, nx) with the bias columns, by blocks of grid rows.
+
+    ``hm`` (ny * nx, n_mean) is the mean surface's basis (the bias columns are zero at predictions);
+    ``E^T phi`` is built per block from the per-axis factors, so memory is bounded by ~1e6 numbers per
+    block, not cells x columns.
+    """
+    mx, my = post.basis.n_basis
+    p, nm = post.prior.n, post.prior.n_mean
+    e3 = post.e_mat.reshape(mx, my, p)
+    out = np.empty((y.size, x.size))
+    step = max(1, int(1e6 // (p * max(x.size, mx))))
+    hm3 = hm.reshape(y.size, x.size, nm)
+    for j0 in range(0, y.size, step):
+        j1 = min(j0 + step, y.size)
+        ty = np.tensordot(py[j0:j1], e3, axes=([1], [1]))  # (nyc, mx, p)
+        r = -np.matmul(px, ty)  # (nyc, nx, p)
+        r[:, :, :nm] += hm3[j0:j1]
+        out[j0:j1] = _quad_rows(r, post.beta_cov, True)
+    return out
+
+
 def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray, return_std: bool,
                           cov_w: FloatArray | None = None) -> tuple[FloatArray, FloatArray | None]:
     """Mean and std on the tensor grid ``(y[i], x[j])`` -> arrays (ny, nx), per-axis products."""
@@ -1374,8 +1470,13 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
     cells = np.column_stack([xx.ravel(), yy.ravel()])
     p = post.prior.n
     many = post.prior.n_bias > 0
-    hm = _query_basis(post.mean, post.prior, cells)  # (ny * nx, p)
-    mean = (post.mean(cells) + hm @ post.delta_beta).reshape(y.size, x.size)
+    if many:  # the bias columns are zero at predictions: keep the mean surface's only
+        nm = post.prior.n_mean
+        hm = post.mean.value_basis(cells)[:, :nm]  # (ny * nx, n_mean)
+        mean = (post.mean(cells) + hm @ post.delta_beta[:nm]).reshape(y.size, x.size)
+    else:
+        hm = _query_basis(post.mean, post.prior, cells)  # (ny * nx, p)
+        mean = (post.mean(cells) + hm @ post.delta_beta).reshape(y.size, x.size)
     px, py = basis.phi(0, x), basis.phi(1, y)  # (nx, mx), (ny, my)
     wmat = post.weights.reshape(mx, my)
     mean += (px @ wmat @ py.T).T
@@ -1388,7 +1489,9 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
         qy = (py[:, :, None] * py[:, None, :]).reshape(y.size, my * my)
         posterior = ((qx @ c4) @ qy.T).T  # (ny, nx)
         var = posterior + truncation_variance(basis, kernel, x, y, grid=True)
-        if p:
+        if many:
+            var += _hilbert_grid_bias_var(post, x, y, px, py, hm)
+        elif p:
             # R = h(x) - E^T phi(x): per coefficient a per-axis product on the grid
             r = hm.reshape(y.size, x.size, p).copy()
             for k in range(p):
@@ -1397,10 +1500,17 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
         std = np.sqrt(np.maximum(var, 0.0))
     outside = ~basis.contains(cells).reshape(y.size, x.size)
     if outside.any():
-        ho = hm.reshape(y.size, x.size, p)[outside]
-        mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta
-        if std is not None:
-            std[outside] = np.sqrt(kernel.variance + _quad_rows(ho, post.beta_cov, many))
+        if many:
+            nm = post.prior.n_mean
+            ho = hm.reshape(y.size, x.size, nm)[outside]
+            mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta[:nm]
+            if std is not None:
+                std[outside] = np.sqrt(kernel.variance + _quad_rows(ho, post.beta_cov[:nm, :nm], False))
+        else:
+            ho = hm.reshape(y.size, x.size, p)[outside]
+            mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta
+            if std is not None:
+                std[outside] = np.sqrt(kernel.variance + _quad_rows(ho, post.beta_cov, many))
     return mean, std
 
 

@@ -174,11 +174,12 @@ def grid_slopes(
         one frame are correlated (texture, pose), so real data want rho > 0.
     path_m : (N,) array_like, optional
         The rover's travelled distance (odometry) when each sample was taken [m]. Adds the attitude-bias
-        design to the nodes: knots every ``knot_spacing_m`` of path (multiples of it, from below the first
-        sample to above the last) and, per node, the mean over its samples of their linear-interpolation
-        weights on the knots (``SlopeObs.path_knots_m``, ``path_weights``; see
-        :class:`arcticnav.mapping.gp.AttitudeBias`). The shared tilt is then modelled, not averaged, so give
-        the white part of the sample variance and ``error_correlation=0``.
+        design to the nodes: knots every ``knot_spacing_m`` of path (the multiples of it next to a
+        sample: from below the first to above the last, less those of stretches without samples) and,
+        per node, the mean over its samples of their linear-interpolation weights on the knots
+        (``SlopeObs.path_knots_m``, ``path_weights``; see :class:`arcticnav.mapping.gp.AttitudeBias`).
+        The shared tilt is then modelled, not averaged, so give the white part of the sample variance and
+        ``error_correlation=0``.
     knot_spacing_m : float
         Knot spacing of the bias along the path [m] (with ``path_m``). A linear interpolant of an OU
         process of correlation length c between knots d apart keeps ``(1 + exp(-d / c)) / 2`` of its
@@ -257,7 +258,8 @@ def slope_path_design(path_m: ArrayLike, *, knot_spacing_m: float = 5.0) -> tupl
     column), each row's bias is the linear interpolant of the bias knots at its path distance ``path_m``
     (the rover's odometry distance when it was observed). Returns ``(knots (K,), weights (N, K))`` for
     ``SlopeObs(..., path_knots_m=knots, path_weights=weights)``; :func:`grid_slopes` builds the same for
-    grid nodes from their samples.
+    grid nodes from their samples. Only the knots next to an observation are kept (a gap in the path adds
+    none); ``weights`` is dense, N x K x 8 bytes.
     """
     s = np.array(path_m, dtype=np.float64, copy=True).reshape(-1)
     if s.size == 0:
@@ -271,20 +273,25 @@ def slope_path_design(path_m: ArrayLike, *, knot_spacing_m: float = 5.0) -> tupl
 
 def _path_hat_weights(s: FloatArray, node: NDArray[np.intp], n_nodes: int, count: FloatArray,
                       spacing_m: float) -> tuple[FloatArray, FloatArray]:
-    """Knots every ``spacing_m`` of path covering ``s`` and each node's mean hat weights on them.
+    """Knots every ``spacing_m`` of path next to the samples ``s`` and each node's mean hat weights on them.
 
     ``s`` (P,) is the path distance of each (sample, node) pair and ``node`` (P,) its node; ``count`` the
-    samples per node. Returns ``knots (K,)`` and ``weights (n_nodes, K)``, rows summing to 1.
+    samples per node. Only the knots of the regular grid (multiples of ``spacing_m``) that carry weight are
+    kept: a stretch of path without slopes (a transit) adds no knots, and the OU prior on the kept ones is
+    the exact marginal of the full grid's, so the model is the same. Returns ``knots (K,)`` and
+    ``weights (n_nodes, K)``, rows summing to 1.
     """
     k0 = math.floor(float(s.min()) / spacing_m)
-    k1 = max(math.ceil(float(s.max()) / spacing_m), k0 + 1)
-    knots = np.arange(k0, k1 + 1, dtype=np.float64) * spacing_m
-    t = (s - knots[0]) / spacing_m
-    left = np.clip(np.floor(t).astype(np.int64), 0, knots.size - 2)
+    n_grid = max(math.ceil(float(s.max()) / spacing_m), k0 + 1) - k0 + 1
+    t = s / spacing_m - k0
+    left = np.clip(np.floor(t).astype(np.int64), 0, n_grid - 2)
     frac = t - left
-    weights = np.zeros((n_nodes, knots.size))
-    np.add.at(weights, (node, left), 1.0 - frac)
-    np.add.at(weights, (node, left + 1), frac)
+    used, col = np.unique(np.concatenate([left, left + 1]), return_inverse=True)
+    col = col.reshape(-1)
+    knots = (used + k0).astype(np.float64) * spacing_m
+    weights = np.zeros((n_nodes, used.size))
+    np.add.at(weights, (node, col[: s.size]), 1.0 - frac)
+    np.add.at(weights, (node, col[s.size:]), frac)
     weights /= count[:, None]
     return knots, weights
 
