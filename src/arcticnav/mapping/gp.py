@@ -667,14 +667,6 @@ def _with_bias(prior: _MeanPrior, h_obs: FloatArray, bias_cols: FloatArray | Non
             np.concatenate([h_obs, bias_cols], axis=1))
 
 
-def _query_basis(mean: _Mean, prior: _MeanPrior, xy: FloatArray) -> FloatArray:
-    """The marginalised coefficients' basis at prediction points: the mean's, then zeros for the bias."""
-    h = mean.value_basis(xy)[:, : prior.n_mean]
-    if prior.n_bias == 0:
-        return h
-    return np.concatenate([h, np.zeros((xy.shape[0], prior.n_bias))], axis=1)
-
-
 def _quad_rows(r: FloatArray, cov: FloatArray, many: bool) -> FloatArray:
     """``diag(R C R^T)`` over the last axis of ``r``; ``many`` (the bias's hundreds of columns) by matmul."""
     if many:
@@ -929,14 +921,9 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
     q = xq.shape[0]
     mean = post.mean(xq)
     nm = post.prior.n_mean  # with the attitude bias only the mean surface's columns are nonzero at queries
-    if post.prior.n_bias == 0:
-        h_q = _query_basis(post.mean, post.prior, xq)
-    else:
-        h_q = post.mean.value_basis(xq)[:, :nm]
-    if post.prior.n_bias == 0:
-        mean += h_q @ post.delta_beta  # the marginalised mean's share: h^T B H^T alpha
-    else:
-        mean += h_q @ post.delta_beta[:nm]
+    h_q = post.mean.value_basis(xq)[:, :nm]
+    mean += h_q @ post.delta_beta[:nm]  # the marginalised mean's share: h^T B H^T alpha
+    pv, ho = post.prior.var[:nm], post.h_obs[:, :nm]
     std = np.empty(q) if return_std else None
     xy_obs = np.concatenate([design.xy_e, design.xy_d])
     radius = kernel.max_lengthscale * math.sqrt(2.0 * KERNEL_EXP_CLAMP)
@@ -953,9 +940,6 @@ def _exact_predict(post: _ExactPosterior, xq: FloatArray, return_std: bool,
             kq, idx = _cross_cov(kernel, design, pts)
             mean[sel_q] += kq @ post.alpha
             hq = h_q[sel_q]
-            pv, ho = post.prior.var, post.h_obs
-            if post.prior.n_bias:
-                pv, ho = pv[:nm], ho[:, :nm]
             if pv.size:
                 kq += (hq * pv) @ ho.T
             v = _forward_solve(post.chol, kq.T)
@@ -1376,21 +1360,26 @@ def _hilbert_covariance_of_weights(post: _HilbertPosterior) -> FloatArray:
 
 def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
                      cov_w: FloatArray | None = None, chunk: int = 2048) -> tuple[FloatArray, FloatArray | None]:
-    """Mean and latent std at scattered points. Outside the box: the prior (mean surface, sqrt(alpha))."""
+    """Mean and latent std at scattered points. Outside the box: the prior (mean surface, sqrt(alpha)).
+
+    With the attitude bias a prediction row's bias columns are zero, so only the mean surface's few
+    columns enter ``h^T delta`` and the prior-side ``h^T Sigma h``; ``R = h - E^T phi`` (all columns) is
+    formed per chunk of at most ~1e6 numbers.
+    """
     basis, kernel = post.basis, post.kernel
+    p, nm = post.prior.n, post.prior.n_mean
+    many = post.prior.n_bias > 0  # the bias's hundreds of columns: matmul quadratic forms, bounded chunks
+    hm = post.mean.value_basis(xq)[:, :nm]  # (Q, n_mean)
     mean = post.mean(xq)
-    p = post.prior.n
-    many = post.prior.n_bias > 0
-    if many:
-        return _hilbert_predict_bias(post, xq, return_std, cov_w, chunk)
-    hm = _query_basis(post.mean, post.prior, xq)
-    mean += hm @ post.delta_beta
+    mean += hm @ post.delta_beta[:nm]
     var = np.full(xq.shape[0], kernel.variance) if return_std else None
     if return_std and p:
-        var += _quad_rows(hm, post.beta_cov, many)
+        var += _quad_rows(hm, post.beta_cov[:nm, :nm], False)
     inside = np.flatnonzero(basis.contains(xq))
     if return_std and cov_w is None:
         cov_w = _hilbert_covariance_of_weights(post)
+    if many:
+        chunk = max(1, min(chunk, int(1e6 // p)))
     for c0 in range(0, inside.size, chunk):
         idx = inside[c0:c0 + chunk]
         h = _design_rows(basis, xq[idx], None)
@@ -1400,40 +1389,9 @@ def _hilbert_predict(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
             posterior = np.einsum("ij,ij->i", h @ cov_w, h)
             var[idx] = posterior + truncation_variance(basis, kernel, xq[idx, 0], xq[idx, 1])
             if p:
-                r = hm[idx] - h @ post.e_mat
+                r = -(h @ post.e_mat)
+                r[:, :nm] += hm[idx]
                 var[idx] += _quad_rows(r, post.beta_cov, many)
-    std = None if var is None else np.sqrt(np.maximum(var, 0.0))
-    return mean, std
-
-
-def _hilbert_predict_bias(post: _HilbertPosterior, xq: FloatArray, return_std: bool,
-                          cov_w: FloatArray | None, chunk: int) -> tuple[FloatArray, FloatArray | None]:
-    """:func:`_hilbert_predict` with the attitude-bias columns, in bounded memory and time.
-
-    A prediction row's bias columns are zero, so only the mean surface's few columns enter
-    ``h^T delta`` and the prior-side ``h^T Sigma h``; ``R = h - E^T phi`` (all columns) is formed per chunk.
-    """
-    basis, kernel = post.basis, post.kernel
-    nm = post.prior.n_mean
-    hm = post.mean.value_basis(xq)[:, :nm]  # (Q, n_mean): the bias part of the query basis is zero
-    mean = post.mean(xq) + hm @ post.delta_beta[:nm]
-    var = None
-    if return_std:
-        var = kernel.variance + _quad_rows(hm, post.beta_cov[:nm, :nm], False)
-        if cov_w is None:
-            cov_w = _hilbert_covariance_of_weights(post)
-    inside = np.flatnonzero(basis.contains(xq))
-    chunk = max(1, min(chunk, int(1e6 // max(post.prior.n, 1))))
-    for c0 in range(0, inside.size, chunk):
-        idx = inside[c0:c0 + chunk]
-        h = _design_rows(basis, xq[idx], None)
-        mean[idx] += h @ post.weights
-        if return_std:
-            posterior = np.einsum("ij,ij->i", h @ cov_w, h)
-            var[idx] = posterior + truncation_variance(basis, kernel, xq[idx, 0], xq[idx, 1])
-            r = -(h @ post.e_mat)
-            r[:, :nm] += hm[idx]
-            var[idx] += _quad_rows(r, post.beta_cov, True)
     std = None if var is None else np.sqrt(np.maximum(var, 0.0))
     return mean, std
 
@@ -1469,14 +1427,9 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
     xx, yy = np.meshgrid(x, y)
     cells = np.column_stack([xx.ravel(), yy.ravel()])
     p = post.prior.n
-    many = post.prior.n_bias > 0
-    if many:  # the bias columns are zero at predictions: keep the mean surface's only
-        nm = post.prior.n_mean
-        hm = post.mean.value_basis(cells)[:, :nm]  # (ny * nx, n_mean)
-        mean = (post.mean(cells) + hm @ post.delta_beta[:nm]).reshape(y.size, x.size)
-    else:
-        hm = _query_basis(post.mean, post.prior, cells)  # (ny * nx, p)
-        mean = (post.mean(cells) + hm @ post.delta_beta).reshape(y.size, x.size)
+    many, nm = post.prior.n_bias > 0, post.prior.n_mean
+    hm = post.mean.value_basis(cells)[:, :nm]  # (ny * nx, n_mean): the bias columns are zero at predictions
+    mean = (post.mean(cells) + hm @ post.delta_beta[:nm]).reshape(y.size, x.size)
     px, py = basis.phi(0, x), basis.phi(1, y)  # (nx, mx), (ny, my)
     wmat = post.weights.reshape(mx, my)
     mean += (px @ wmat @ py.T).T
@@ -1496,21 +1449,14 @@ def _hilbert_predict_grid(post: _HilbertPosterior, x: FloatArray, y: FloatArray,
             r = hm.reshape(y.size, x.size, p).copy()
             for k in range(p):
                 r[:, :, k] -= (px @ post.e_mat[:, k].reshape(mx, my) @ py.T).T
-            var += _quad_rows(r, post.beta_cov, many)
+            var += _quad_rows(r, post.beta_cov, False)
         std = np.sqrt(np.maximum(var, 0.0))
     outside = ~basis.contains(cells).reshape(y.size, x.size)
     if outside.any():
-        if many:
-            nm = post.prior.n_mean
-            ho = hm.reshape(y.size, x.size, nm)[outside]
-            mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta[:nm]
-            if std is not None:
-                std[outside] = np.sqrt(kernel.variance + _quad_rows(ho, post.beta_cov[:nm, :nm], False))
-        else:
-            ho = hm.reshape(y.size, x.size, p)[outside]
-            mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta
-            if std is not None:
-                std[outside] = np.sqrt(kernel.variance + _quad_rows(ho, post.beta_cov, many))
+        ho = hm.reshape(y.size, x.size, nm)[outside]
+        mean[outside] = post.mean(cells[outside.ravel()]) + ho @ post.delta_beta[:nm]
+        if std is not None:
+            std[outside] = np.sqrt(kernel.variance + _quad_rows(ho, post.beta_cov[:nm, :nm], False))
     return mean, std
 
 
