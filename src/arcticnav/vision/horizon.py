@@ -46,6 +46,7 @@ Everything here is pure: arrays in, new arrays out, no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -1109,13 +1110,25 @@ def _fog_kernel(gray: NDArray[np.uint8], rows: NDArray[np.int64], depth: int, fo
     return out
 
 
-def _check_skip_input(gray: NDArray, rows: NDArray, caller: str) -> None:
+def _check_skip_input(gray: NDArray, rows: NDArray, gap_px: int, caller: str) -> None:
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError(f"{caller}: expected a (H, W) uint8 image, got {gray.dtype} {gray.shape}")
     if np.shape(rows) != (gray.shape[1],):
         raise ValueError(f"{caller}: rows must have shape ({gray.shape[1]},), got {np.shape(rows)}")
     if not np.isfinite(rows).all():  # a NaN row would be cast to int64's minimum and returned as such
         raise ValueError(f"{caller}: rows must be finite")
+    if gap_px < 0:
+        raise ValueError(f"{caller}: gap_px must be >= 0, got {gap_px}")
+
+
+def _skip_runs(gray: NDArray[np.uint8], rows: NDArray[np.float64], kernel: Callable[..., NDArray[np.int64]],
+               run_frac: float, gap_px: int) -> NDArray[np.float64]:
+    """The skips' common frame: ``kernel(gray, base_rows)`` proposes a new row per column (-1: none) and
+    only long, smooth runs of proposals are taken (:func:`_apply_runs`)."""
+    base = _clip(np.round(rows), 0, gray.shape[0] - 1).astype(np.int64)
+    found = kernel(np.ascontiguousarray(gray), base)
+    min_run = max(1, int(run_frac * gray.shape[1]))
+    return _apply_runs(base, found, min_run, 2, int(gap_px)).astype(np.float64)
 
 
 def fog_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: int = 12, run_frac: float = 0.04,
@@ -1136,16 +1149,12 @@ def fog_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: in
     column are moved, after bridging up to ``gap_px`` stray columns (:func:`_apply_runs`).
     ``depth_px <= 0`` returns ``rows`` unchanged.
     """
-    _check_skip_input(gray, rows, "fog_skip")
-    if gap_px < 0:
-        raise ValueError(f"fog_skip: gap_px must be >= 0, got {gap_px}")
+    _check_skip_input(gray, rows, gap_px, "fog_skip")
     h, w = gray.shape
     if depth_px <= 0 or h < 10 or w < 1:
         return rows
-    base = _clip(np.round(rows), 0, h - 1).astype(np.int64)
-    found = _fog_kernel(np.ascontiguousarray(gray), base, int(depth_px), float(fog_tol), float(margin),
-                        float(ground_tol))
-    return _apply_runs(base, found, max(1, int(run_frac * w)), 2, int(gap_px)).astype(np.float64)
+    return _skip_runs(gray, rows, lambda g, base: _fog_kernel(g, base, int(depth_px), float(fog_tol), float(margin),
+                                                              float(ground_tol)), run_frac, gap_px)
 
 
 @numba.njit(cache=True)
@@ -1220,19 +1229,15 @@ def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: i
     another row) are bridged by a running median of the found rows (:func:`_apply_runs`).
     Returns new rows (integer-valued floats); ``depth_px <= 0`` returns ``rows`` unchanged.
     """
-    _check_skip_input(gray, rows, "foot_skip")
+    _check_skip_input(gray, rows, gap_px, "foot_skip")
     if plateau_px < 1:
         raise ValueError(f"foot_skip: plateau_px must be >= 1, got {plateau_px}")
-    if gap_px < 0:
-        raise ValueError(f"foot_skip: gap_px must be >= 0, got {gap_px}")
     h, w = gray.shape
     if depth_px <= 0 or h < plateau_px + 3 or w < 1:
         return rows
-    base = _clip(np.round(rows), 0, h - 1).astype(np.int64)
-    found = _foot_kernel(np.ascontiguousarray(gray), base, int(depth_px), int(plateau_px), float(plateau_tol),
-                         float(margin), float(min_step), float(ramp), float(dark))
-    min_run = max(1, int(run_frac * w))
-    return _apply_runs(base, found, min_run, 2, int(gap_px)).astype(np.float64)
+    return _skip_runs(gray, rows, lambda g, base: _foot_kernel(g, base, int(depth_px), int(plateau_px),
+                                                               float(plateau_tol), float(margin), float(min_step),
+                                                               float(ramp), float(dark)), run_frac, gap_px)
 
 
 #: Rows of band kept above the refinement search range: the ramp walk and its clean reference above.
