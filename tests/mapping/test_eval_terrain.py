@@ -137,28 +137,22 @@ def test_regional_prior_reports_the_tilt_of_its_windows():
     assert 1.0 <= reg["variance_factor"] < 1.3
 
 
-def test_robust_tilt_prior_ignores_one_steep_window():
-    """The median statistic is 1.4826 median |g| over the windows' tilt components: one valley-wall window
-    inflates the RMS several-fold but moves the robust scale by one rank only."""
+def test_robust_tilt_diagnostic_ignores_one_steep_window():
+    """The reported robust scale is 1.4826 median |g| over the windows' tilt components: one valley-wall
+    window inflates the RMS (the plane prior's std) several-fold but moves the robust scale by one rank only."""
     gentle = [(0.03, -0.02), (-0.04, 0.01), (0.02, 0.04), (-0.01, -0.03), (0.05, 0.02), (-0.02, -0.05), (0.01, 0.03)]
     sites = [_Tilted(gx, gy) for gx, gy in gentle] + [_Tilted(0.6, -0.5)]
-    rms = regional_prior(sites, np.zeros((1, 2)), window_m=400.0)
-    med = regional_prior(sites, np.zeros((1, 2)), window_m=400.0, tilt_statistic="median")
-    tilts = np.array(med["window_tilts"])
+    reg = regional_prior(sites, np.zeros((1, 2)), window_m=400.0)
+    tilts = np.array(reg["window_tilts"])
     assert tilts.shape == (8, 2)
     assert np.abs(tilts).ravel() == pytest.approx(np.abs(np.array(gentle + [(0.6, -0.5)])).ravel(), abs=0.01)
     comps = np.abs(np.array(gentle + [(0.6, -0.5)])).ravel()
-    assert med["gradient_median_std"] == pytest.approx(1.4826 * np.median(comps), rel=0.1)
-    assert med["gradient_std"] == med["gradient_median_std"] and med["tilt_statistic"] == "median"
-    assert rms["gradient_std"] == rms["gradient_rms"] and rms["tilt_statistic"] == "rms"
+    assert reg["gradient_median_std"] == pytest.approx(1.4826 * np.median(comps), rel=0.1)
+    assert reg["gradient_std"] == reg["gradient_rms"]
     # the gentle windows' own spread is ~0.03 m/m; the steep window drives the RMS to ~0.2
     gentle_rms = np.sqrt(np.mean(np.square(gentle)))
-    assert med["gradient_median_std"] < 1.5 * gentle_rms
-    assert rms["gradient_rms"] > 4.0 * gentle_rms
-    # same windows, same variogram: only the tilt statistic differs
-    assert med["variance_m2"] == rms["variance_m2"]
-    with pytest.raises(ValueError, match="tilt_statistic"):
-        regional_prior(sites, np.zeros((1, 2)), tilt_statistic="mean")
+    assert reg["gradient_median_std"] < 1.5 * gentle_rms
+    assert reg["gradient_rms"] > 4.0 * gentle_rms
 
 
 def test_robust_and_rms_tilt_agree_on_gaussian_tilts():
@@ -166,7 +160,7 @@ def test_robust_and_rms_tilt_agree_on_gaussian_tilts():
     rng = np.random.default_rng(4)
     s = 0.05
     sites = [_Tilted(*rng.normal(0.0, s, 2)) for _ in range(40)]
-    med = regional_prior(sites, np.zeros((1, 2)), window_m=400.0, tilt_statistic="median")
+    med = regional_prior(sites, np.zeros((1, 2)), window_m=400.0)
     assert med["gradient_median_std"] == pytest.approx(s, rel=0.25)
     assert med["gradient_rms"] == pytest.approx(s, rel=0.2)
 
@@ -294,40 +288,17 @@ def test_attitude_model_slopes_carry_the_path_design_and_the_white_share():
     assert _attitude_bias(TerrainEvalConfig(attitude_bias_model=False), model) is None
 
 
-def test_fitted_tilt_prior_is_centred_on_the_regional_windows_and_off_by_default():
-    from arcticnav.eval.terrain import TerrainEvalConfig, hyperprior_for
-
-    regional = {"variance_m2": 430.0, "lengthscale_m": 91.0, "gradient_rms": 0.2, "gradient_std": 0.18,
-                "variance_factor": 3.2}
-    assert hyperprior_for(TerrainEvalConfig(), regional).mean_gradient_std is None
-    tilt = hyperprior_for(TerrainEvalConfig(fit_gradient_prior=True, gradient_prior_factor=2.5), regional)
-    assert tilt.mean_gradient_std.median == 0.18 and tilt.mean_gradient_std.factor == 2.5
-    # no regional windows, or a vague plane prior: nothing to centre it on
-    assert hyperprior_for(TerrainEvalConfig(fit_gradient_prior=True), None).mean_gradient_std is None
-    off = TerrainEvalConfig(fit_gradient_prior=True, regional_gradient_prior=False)
-    assert hyperprior_for(off, regional).mean_gradient_std is None
-
-
-def test_landmarks_rescale_a_too_large_tilt_prior():
-    """A gently tilted site (0.03 m/m) with a regional tilt prior of 0.3 m/m: the fit moves the map's tilt
-    prior std below the centre; holding a value builds the map with it."""
+def test_map_holds_the_regional_tilt_prior():
+    """With the regional gradient prior (the default) the map's plane-tilt prior std is the regional one."""
     from arcticnav.eval.terrain import TerrainEvalConfig, _fit_gp
 
-    cfg = TerrainEvalConfig(fit_gradient_prior=True)
+    cfg = TerrainEvalConfig(optimize=False)
     path = s_path(BOUNDS)
     obs = synthesise_observations(_Tilted(0.03, -0.01), path, BOUNDS, np.random.default_rng(0))
     elev = obs.elevations(0.5, cfg.selection)
     regional = {"variance_m2": 4.0, "lengthscale_m": 50.0, "gradient_rms": 0.3}
     lo, hi = elev.xy.min(0) - 50.0, elev.xy.max(0) + 50.0
-    box = (lo[0], hi[0], lo[1], hi[1])
-    gp, _ = _fit_gp(cfg, box, elev, None, regional)
-    assert 0.3 / 3.0**3 < gp.mean_prior_std[1] < 0.2
-    # the posterior mean of g^2 (Laplace) is wider than its mode
-    post, _ = _fit_gp(TerrainEvalConfig(fit_gradient_prior=True, gradient_prior_posterior_mean=True), box, elev,
-                      None, regional)
-    assert post.mean_prior_std[1] > 1.05 * gp.mean_prior_std[1]
-    held, _ = _fit_gp(TerrainEvalConfig(fit_gradient_prior=True, optimize=False), box, elev, None, regional,
-                      gradient_std=0.05)
-    assert held.mean_prior_std[1] == 0.05
-    plain, _ = _fit_gp(TerrainEvalConfig(optimize=False), box, elev, None, regional)
-    assert plain.mean_prior_std[1] == 0.3
+    plain, _ = _fit_gp(cfg, (lo[0], hi[0], lo[1], hi[1]), elev, None, regional)
+    assert plain.mean_prior_std == (100.0, 0.3)
+    held, _ = _fit_gp(cfg, (lo[0], hi[0], lo[1], hi[1]), elev, None, {**regional, "gradient_std": 0.05})
+    assert held.mean_prior_std == (100.0, 0.05)

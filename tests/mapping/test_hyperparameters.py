@@ -265,16 +265,6 @@ def test_fit_likelihood_with_the_marginalised_plane_is_the_maps(prior_draw):
         fd = (reduced_rank_lml(se, sd, basis, x + e, gradient=False, extra_var=extra)[0]
               - reduced_rank_lml(se, sd, basis, x - e, gradient=False, extra_var=extra)[0]) / (2 * step)
         assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-4)
-    # the gradient in the log prior variances of the plane's columns (fit_mean_gradient_std uses it)
-    from arcticnav.mapping.hyperparameters import _reduced_rank_lml
-
-    d_extra = _reduced_rank_lml(se, sd, basis, x, extra_var=extra)[2]
-    for j in range(extra.size):
-        e = np.zeros(extra.size)
-        e[j] = step
-        fd = (reduced_rank_lml(se, sd, basis, x, gradient=False, extra_var=extra * np.exp(e))[0]
-              - reduced_rank_lml(se, sd, basis, x, gradient=False, extra_var=extra * np.exp(-e))[0]) / (2 * step)
-        assert d_extra[j] == pytest.approx(fd, rel=1e-4, abs=1e-4)
     # a fixed plane at the prior's centre (0, 0) misses the 0.08 tilt: the marginalised one scores higher
     fixed = reduced_rank_lml(_hilbert_stats(basis, design.xy_e, None, y[:ne], design.var_e),
                              _hilbert_stats(basis, design.xy_d, design.u_d, y[ne:], design.var_d), basis, x,
@@ -305,62 +295,3 @@ def test_laplace_std_shrinks_with_data_and_the_posterior_mean_exceeds_the_mode()
     with pytest.raises(ValueError, match="laplace"):
         fit_hyperparameters(ElevationObs(xy, z, 0.25), kernel=SquaredExponential(5.0, 25.0),
                             max_iter=5).posterior_mean_kernel()
-
-
-def test_fitted_gradient_prior_std_without_information_is_the_prior_centre():
-    """One landmark sits at the plane's reference point: the gradient columns vanish there, the likelihood
-    does not depend on the tilt prior's std, and the MAP fit returns its prior's median (both solvers)."""
-    from arcticnav.mapping.hyperparameters import Hyperprior, LogNormal
-
-    elev = ElevationObs(np.array([[10.0, 20.0]]), np.array([3.0]), 1.0)
-    prior = Hyperprior((LogNormal(10.0, 5.0),), (LogNormal(17.7, 3.0),), mean_gradient_std=LogNormal(0.2, 2.5))
-    for solver in ("scalable", "exact"):
-        fit = fit_hyperparameters(elev, kernel=SquaredExponential(10.0, 17.7), solver=solver, fit_noise=False,
-                                  mean_prior_std=(100.0, 0.05), hyperprior=prior, fit_mean_gradient_std=True)
-        assert fit.mean_gradient_std == pytest.approx(0.2, rel=0.02)
-    plain = fit_hyperparameters(elev, kernel=SquaredExponential(10.0, 17.7), fit_noise=False,
-                                mean_prior_std=(100.0, 0.05), hyperprior=prior)
-    assert plain.mean_gradient_std is None
-
-
-@pytest.fixture(scope="module")
-def flat_site():
-    """40 landmarks on a nearly flat 200 m site (tilt 0.011 m/m, 1 m of relief over ~30 m, 0.1 m noise)."""
-    rng = np.random.default_rng(3)
-    xy = rng.uniform(0, 200, (40, 2))
-    z = 0.01 * xy[:, 0] - 0.005 * xy[:, 1] + np.sin(xy[:, 0] / 30.0) * np.cos(xy[:, 1] / 40.0) \
-        + rng.normal(0, 0.1, 40)
-    return ElevationObs(xy, z, 0.01)
-
-
-def test_fitted_gradient_prior_std_falls_below_a_too_large_centre(flat_site):
-    """Many landmarks on a flat site pull the tilt prior's std well below a prior centred at 0.3 m/m, and
-    both solvers agree (the scalable one with the analytic gradient, the exact one by finite differences)."""
-    from arcticnav.mapping.hyperparameters import Hyperprior, LogNormal
-
-    prior = Hyperprior((LogNormal(1.0, 5.0),), (LogNormal(30.0, 3.0),), LogNormal(1.0, 3.0),
-                       mean_gradient_std=LogNormal(0.3, 3.0))
-    kw = dict(kernel=SquaredExponential(1.0, 30.0), mean_prior_std=(100.0, 0.3), hyperprior=prior)
-    fit = fit_hyperparameters(flat_site, fit_mean_gradient_std=True, laplace=True, **kw)
-    assert fit.mean_gradient_std < 0.1
-    # its Laplace posterior std in log g: finite, narrower than the prior's log(3), not a point
-    assert 0.05 < fit.mean_gradient_log_std < np.log(3.0)
-    assert len(fit.log_std) == 4
-    exact = fit_hyperparameters(flat_site, fit_mean_gradient_std=True, solver="exact", **kw)
-    assert exact.mean_gradient_std < 0.1
-    assert fit.lml + fit.log_prior == pytest.approx(exact.lml + exact.log_prior, abs=0.2)
-    # the fit gains posterior mass over holding the std at the prior's centre
-    held = fit_hyperparameters(flat_site, **kw)
-    assert fit.lml + fit.log_prior > held.lml + held.log_prior
-
-
-def test_fitted_gradient_prior_std_rejects_bad_input(flat_site):
-    with pytest.raises(ValueError, match="mean='plane'"):
-        fit_hyperparameters(flat_site, mean="constant", mean_prior_std=(100.0, 0.3), fit_mean_gradient_std=True)
-    with pytest.raises(ValueError, match="mean_prior_std"):
-        fit_hyperparameters(flat_site, fit_mean_gradient_std=True)
-    with pytest.raises(ValueError, match="bounds"):
-        fit_hyperparameters(flat_site, mean_prior_std=(100.0, 0.3), fit_mean_gradient_std=True,
-                            mean_gradient_std_bounds=(0.5, 0.1))
-    with pytest.raises(ValueError, match="> 0"):
-        fit_hyperparameters(flat_site, mean_prior_std=(100.0, 0.0), fit_mean_gradient_std=True)

@@ -22,11 +22,8 @@ maximum-a-posteriori fit (eq 75 plus weak log-normal hyperpriors, :func:`hyperpr
 centred on the thesis's alpha = 10 m^2, l = sqrt(315) m, the noise scales on 1, the regional variance on
 the regional prior's); the landmarks-only fit rescales the regional variance and the map with slopes
 holds that value. The mean plane is marginalised (``TerrainGP.mean_prior_std``), its gradient with the
-prior ``N(0, gradient_std^2)`` of the same regional windows (their tilts' RMS by default;
-``gradient_prior_statistic``), in the map and in the fit's likelihood alike, so its uncertainty is part of
-the std that the coverage figures score. With ``fit_gradient_prior`` (round 8, off by default) the
-landmarks-only fit also rescales that std within a log-normal prior at the windows' value, and the map
-with slopes holds it.
+prior ``N(0, gradient_std^2)`` of the same regional windows (the RMS of their tilts), in the map and in
+the fit's likelihood alike, so its uncertainty is part of the std that the coverage figures score.
 
 This module does file I/O and plotting (it is ``eval/``); the mapping core does neither.
 """
@@ -406,10 +403,6 @@ class TerrainEvalConfig:
     #: with the regional prior: the plane gradient's prior is N(0, gradient_std^2) of the regional windows
     #: (:func:`regional_prior`) instead of a vague one centred on the elevations' own plane
     regional_gradient_prior: bool = True
-    #: the windows' tilt spread that sets that prior's std: "rms" (the RMS of the tilt components) or
-    #: "median" (robust: 1.4826 x the median |component|, the Gaussian-consistent scale about 0 that one
-    #: steep window, e.g. a valley wall, cannot move by more than one rank)
-    gradient_prior_statistic: str = "rms"
     #: refits of the hyperparameters about the generalised-least-squares plane of the previous fit (which
     #: uses the slopes too); 0: the fit holds the elevations' least-squares plane fixed
     plane_refits: int = 1
@@ -455,19 +448,6 @@ class TerrainEvalConfig:
     #: node noise ``var (rho + (1 - rho) / n)`` (rounds 1-6)
     attitude_bias_model: bool = True
     attitude_knot_spacing_m: float = 5.0
-    #: round 8: with the regional gradient prior and ``hyperprior``: fit the plane-tilt prior's std by MAP too
-    #: (``fit_hyperparameters(fit_mean_gradient_std=True)``), within a log-normal prior at the regional
-    #: windows' value (``regional_prior(...)["gradient_std"]``) of factor ``gradient_prior_factor``; the
-    #: landmarks rescale it as they rescale the regional variance. False: hold it at the regional value
-    fit_gradient_prior: bool = False
-    gradient_prior_factor: float = 3.0
-    #: the map with slopes holds the tilt prior's std that the landmarks-only fit found (as the regional
-    #: variance, ``regional_variance_from_landmarks``); False: the slopes' fit rescales it too
-    gradient_prior_from_landmarks: bool = True
-    #: with ``fit_gradient_prior``: the map uses ``g exp(s^2)``, the root of the Laplace posterior mean of
-    #: ``g^2`` (s: the posterior std of log g about the MAP fit), not the mode g (which a few landmarks that
-    #: see one draw of the tilt bias low)
-    gradient_prior_posterior_mean: bool = False
     landmarks: LandmarkSynthesis = field(default_factory=LandmarkSynthesis)
     slopes: SlopeSynthesis = field(default_factory=SlopeSynthesis)
     #: 1-sigma <= 5 m as in the thesis; no initial-range test: the SLAM archive at 0.07 landmarks per metre has
@@ -486,7 +466,6 @@ def regional_prior(
     cell_m: float = 10.0,
     lags_m: tuple[float, float] = (60.0, 300.0),
     lengthscales_m: FloatArray | None = None,
-    tilt_statistic: str = "rms",
 ) -> dict:
     """A regional SE term (variance, length scale) from terrain *other than* the mapped site.
 
@@ -502,20 +481,18 @@ def regional_prior(
     The windows' least-squares tilts give the prior of the map's plane gradient: ``gradient_rms``, the
     RMS of their gradient components (about 0; a site-sized window of this terrain is tilted by about
     that much), which keeps a plane fitted to a few hundred metres of traverse from extrapolating a
-    local gradient across the site as if any tilt up to 0.5 m/m were as likely. ``tilt_statistic="median"``
-    uses the robust scale instead, ``gradient_median_std = 1.4826 median |g|`` over the tilt components
-    (consistent for ``g ~ N(0, s^2)``: ``median |g| = 0.6745 s``), the tilt's analogue of the median
-    variogram: a few steep windows (valley walls) move it by a rank each, not by their square.
+    local gradient across the site as if any tilt up to 0.5 m/m were as likely. The robust scale
+    ``gradient_median_std = 1.4826 median |g|`` over the tilt components (consistent for ``g ~ N(0, s^2)``:
+    ``median |g| = 0.6745 s``) is reported as a diagnostic only (round 6 tried it as the prior's std: not
+    adopted, docs/terrain.md).
 
     Returns
     -------
     dict
         ``variance_m2``, ``lengthscale_m``, ``n_windows``, ``residual_std_m`` (mean over windows),
-        ``gradient_rms`` and ``gradient_median_std`` [m/m], ``gradient_std`` (the one ``tilt_statistic``
-        picks: the plane gradient prior's std), ``tilt_statistic``, ``window_tilts`` (per window, x and y).
+        ``gradient_rms`` and ``gradient_median_std`` [m/m], ``gradient_std`` (the plane gradient prior's
+        std: ``gradient_rms``), ``window_tilts`` (per window, x and y).
     """
-    if tilt_statistic not in ("rms", "median"):
-        raise ValueError(f"tilt_statistic must be 'rms' or 'median', got {tilt_statistic!r}")
     half = 0.5 * window_m
     ax = np.arange(-half + 0.5 * cell_m, half, cell_m)
     gx, gy = np.meshgrid(ax, ax)
@@ -552,14 +529,14 @@ def regional_prior(
     b = 1.0 - np.exp(-0.5 * (h[use] / best[2]) ** 2)
     per_window = np.maximum(np.asarray(gammas)[:, use] @ b / (b @ b), 1e-12)
     log_sd = float(np.std(np.log(per_window), ddof=1)) if n > 1 else 0.0
-    # the plane gradient prior's std: RMS, or its robust analogue (median |g| of N(0, s^2) is 0.6745 s)
+    # the plane gradient prior's std: RMS; its robust analogue (median |g| of N(0, s^2) is 0.6745 s) for diagnosis
     g_abs = np.abs(np.asarray(tilts)).ravel()
     g_rms = float(np.sqrt(np.mean(g_abs ** 2)))
     g_med = float(np.median(g_abs) / 0.6744897501960817)
     return {"variance_m2": best[1], "lengthscale_m": best[2], "n_windows": n,
             "residual_std_m": float(np.sqrt(np.mean(resid_var))),
             "gradient_rms": g_rms, "gradient_median_std": g_med,
-            "gradient_std": g_med if tilt_statistic == "median" else g_rms, "tilt_statistic": tilt_statistic,
+            "gradient_std": g_rms,
             "window_tilts": np.asarray(tilts).tolist(),
             "window_variances_m2": per_window.tolist(),
             "variance_factor": math.exp(log_sd * math.sqrt(1.0 + 1.0 / n))}
@@ -632,16 +609,7 @@ def hyperprior_for(cfg: TerrainEvalConfig, regional: dict | None = None):
         variances.append(LogNormal(regional["variance_m2"], f) if cfg.fit_regional_variance else None)
         lengthscales.append(None)
     noise = None if cfg.noise_scale_prior_factor is None else LogNormal(1.0, cfg.noise_scale_prior_factor)
-    tilt = None
-    if _fits_gradient_prior(cfg, regional):
-        tilt = LogNormal(float(regional.get("gradient_std", regional["gradient_rms"])), cfg.gradient_prior_factor)
-    return Hyperprior(tuple(variances), tuple(lengthscales), noise, noise, tilt)
-
-
-def _fits_gradient_prior(cfg: TerrainEvalConfig, regional: dict | None) -> bool:
-    """Whether the MAP fit rescales the plane-tilt prior's std (round 8): it needs the regional tilt prior."""
-    return (cfg.fit_gradient_prior and cfg.hyperprior and regional is not None and cfg.regional_gradient_prior
-            and cfg.mean == "plane" and cfg.mean_prior_std is not None)
+    return Hyperprior(tuple(variances), tuple(lengthscales), noise, noise)
 
 
 def _min_lengthscale(cfg: TerrainEvalConfig, bounds, regional: dict | None) -> float:
@@ -668,11 +636,9 @@ def _attitude_bias(cfg: TerrainEvalConfig, slopes: SlopeObs | None) -> AttitudeB
 
 
 def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs | None,
-            regional: dict | None = None, regional_variance_m2: float | None = None,
-            gradient_std: float | None = None) -> tuple[TerrainGP, float]:
+            regional: dict | None = None, regional_variance_m2: float | None = None) -> tuple[TerrainGP, float]:
     """Fit the hyperparameters (MAP or eq 75) and build the map; ``regional_variance_m2`` holds the regional
-    term at that variance (e.g. the landmarks-only fit's) instead of fitting it, ``gradient_std`` the plane
-    tilt prior's std [m/m] (with ``cfg.fit_gradient_prior``; the map's ``mean_prior_std[1]``)."""
+    term at that variance (e.g. the landmarks-only fit's) instead of fitting it."""
     from arcticnav.mapping.hyperparameters import fit_hyperparameters
 
     t0 = time.perf_counter()
@@ -690,9 +656,6 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
         fixed_v = (False,) * (n - 1) + (not fit_regional,)
         if cfg.regional_gradient_prior and cfg.mean == "plane" and prior_std is not None:
             prior_std, centre = (prior_std[0], regional.get("gradient_std", regional["gradient_rms"])), (0.0, 0.0)
-    fit_tilt = _fits_gradient_prior(cfg, regional) and gradient_std is None
-    if _fits_gradient_prior(cfg, regional) and gradient_std is not None:
-        prior_std = (prior_std[0], float(gradient_std))
 
     bias = _attitude_bias(cfg, slopes)
 
@@ -716,19 +679,11 @@ def _fit_gp(cfg: TerrainEvalConfig, bounds, elev: ElevationObs, slopes: SlopeObs
                                       fixed_lengthscales=fixed_l, fixed_variances=fixed_v,
                                       hyperprior=hyperprior, max_iter=cfg.fit_max_iter,
                                       lengthscale_bounds_m=(_min_lengthscale(cfg, bounds, regional), 5000.0),
-                                      laplace=(cfg.variance_posterior_mean
-                                               or (fit_tilt and cfg.gradient_prior_posterior_mean)) and k == refits,
-                                      attitude_bias=bias, fit_mean_gradient_std=fit_tilt and marginal)
+                                      laplace=cfg.variance_posterior_mean and k == refits, attitude_bias=bias)
             kernel, se, sd = res.kernel, res.elevation_noise_scale, max(res.slope_noise_scale,
                                                                          cfg.min_slope_noise_scale)
             if res.log_std is not None and cfg.variance_posterior_mean:
                 kernel = res.posterior_mean_kernel()
-            if res.mean_gradient_std is not None:
-                g = res.mean_gradient_std
-                sg = res.mean_gradient_log_std
-                if cfg.gradient_prior_posterior_mean and sg is not None and math.isfinite(sg):
-                    g *= math.exp(sg * sg)
-                prior_std = (prior_std[0], g)
     return build(kernel, se, sd), time.perf_counter() - t0
 
 
@@ -781,8 +736,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
     regional = None
     if cfg.regional_prior:
         train, centres, source = _training_terrain(cfg)
-        regional = {**regional_prior(train, centres, window_m=cfg.site_size_m,
-                                     tilt_statistic=cfg.gradient_prior_statistic), "source": source}
+        regional = {**regional_prior(train, centres, window_m=cfg.site_size_m), "source": source}
     for frac in cfg.fractions:
         elev = obs.elevations(frac, cfg.selection)
         slopes = obs.slopes(frac, attitude_model=cfg.attitude_bias_model and cfg.slopes.attitude_sigma_deg > 0,
@@ -794,10 +748,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
         held = None
         if regional is not None and cfg.hyperprior and cfg.fit_regional_variance and cfg.regional_variance_from_landmarks:
             held = gp_l.kernel_.parts[-1].variance
-        held_tilt = None
-        if _fits_gradient_prior(cfg, regional) and cfg.gradient_prior_from_landmarks:
-            held_tilt = gp_l.mean_prior_std[1]
-        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes, regional, held, held_tilt)
+        gp_ls, t_ls = _fit_gp(cfg, bounds, elev, slopes, regional, held)
         g_l = gp_l.predict_grid(bounds, cfg.resolution_m)
         g_ls = gp_ls.predict_grid(bounds, cfg.resolution_m)
         row = {"fraction": frac, "n_landmarks": len(elev), "n_slope_nodes": len(slopes),

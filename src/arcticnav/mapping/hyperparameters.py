@@ -25,12 +25,6 @@ prior on each parameter (:class:`LogNormal`, collected in :class:`Hyperprior`) a
 prior's median with no information in the data and the maximum-likelihood values with much of it.
 The prior is a density in the log parameters (its mode there is the median).
 
-The plane's tilt prior (``fit_mean_gradient_std=True``). With the plane marginalised, the likelihood
-depends on the std ``g`` of its gradient's prior through the two gradient columns' prior variances
-``g^2`` (the extra spectrum entries of the augmented basis); ``d lml / d log g`` is twice the sum of the
-per-column derivative ``-1/2 (1 - (A^-1)_jj - beta_j^2)`` over them. ``g`` is then one more parameter
-of the fit, with its own log-normal prior (``Hyperprior.mean_gradient_std``).
-
 Pure functions; no plotting here (see ``arcticnav.eval.terrain.plot_hyperparameter_sweep``).
 """
 
@@ -119,16 +113,12 @@ class Hyperprior:
     elevation_noise_scale, slope_noise_scale : LogNormal, optional
         Priors of the two noise multipliers (e.g. ``LogNormal(1.0, 3.0)``: the stated variances are right
         to within a factor 3).
-    mean_gradient_std : LogNormal, optional
-        Prior of the plane's gradient prior std [m/m], used when :func:`fit_hyperparameters` fits it
-        (``fit_mean_gradient_std=True``; e.g. centred on a regional DEM's window tilts); None: flat.
     """
 
     variances: tuple[LogNormal | None, ...] = ()
     lengthscales: tuple[LogNormal | None, ...] = ()
     elevation_noise_scale: LogNormal | None = None
     slope_noise_scale: LogNormal | None = None
-    mean_gradient_std: LogNormal | None = None
 
     def vectors(self, n_parts: int) -> tuple[FloatArray, FloatArray]:
         """Prior means of the log parameters and their precisions (0: flat), in the fit's order
@@ -180,13 +170,6 @@ class HyperparameterFit:
         Likelihood evaluations.
     success : bool
     message : str
-    mean_gradient_std : float, optional
-        With ``fit_mean_gradient_std=True``: the fitted std of the plane gradient's prior [m/m] (the
-        map's ``mean_prior_std[1]``); None when it was not fitted.
-    mean_gradient_log_std : float, optional
-        With it fitted and ``laplace=True``: the Laplace posterior std of ``log mean_gradient_std`` (NaN
-        where the curvature is not positive). ``mean_gradient_std * exp(s^2)`` is then the root of the
-        posterior mean of its square, the quantity the far-field variance is linear in.
     """
 
     kernel: Kernel
@@ -198,8 +181,6 @@ class HyperparameterFit:
     message: str
     log_prior: float = 0.0
     log_std: tuple[float, ...] | None = None
-    mean_gradient_std: float | None = None
-    mean_gradient_log_std: float | None = None
 
     def posterior_mean_kernel(self) -> Kernel:
         """The kernel with each variance replaced by its posterior mean under the Laplace approximation
@@ -257,21 +238,6 @@ def reduced_rank_lml(
     gradient: bool = True,
     extra_var: FloatArray | None = None,
 ) -> tuple[float, FloatArray | None]:
-    """Eq 75 in reduced-rank form and its gradient (see :func:`_reduced_rank_lml`, which also returns
-    the gradient in the log prior variances of the extra columns)."""
-    lml, grad, _ = _reduced_rank_lml(stats_e, stats_d, basis, log_params, gradient=gradient, extra_var=extra_var)
-    return lml, grad
-
-
-def _reduced_rank_lml(
-    stats_e: _HilbertStats,
-    stats_d: _HilbertStats,
-    basis: HilbertBasis,
-    log_params: FloatArray,
-    *,
-    gradient: bool = True,
-    extra_var: FloatArray | None = None,
-) -> tuple[float, FloatArray | None, FloatArray | None]:
     """Eq 75 in reduced-rank form and its gradient in ``(log alpha_i, log l_i, ..., log s_e, log s_d)``.
 
     ``extra_var`` (p,): prior variances of ``p`` fixed extra columns of the statistics (the mean's basis
@@ -284,9 +250,7 @@ def _reduced_rank_lml(
                                   - yy_e / s_e + 2 m^T r_e / s_e - m^T G_e m / s_e),   m = S^1/2 beta
 
     and, with ``S_j = sum_i S_ij`` over the SE terms, ``d log S_j / d log alpha_i = S_ij / S_j`` and
-    ``d log S_j / d log l_i = S_ij / S_j (2 - l_i^2 |omega_j|^2)`` (SE spectrum). The same first formula
-    holds for an extra column's prior variance: the third return value is ``d lml / d log extra_var``
-    (p,) (None without extra columns or without ``gradient``).
+    ``d log S_j / d log l_i = S_ij / S_j (2 - l_i^2 |omega_j|^2)`` (SE spectrum).
     """
     x = np.asarray(log_params, dtype=np.float64)
     n_parts = (x.size - 2) // 2
@@ -307,7 +271,7 @@ def _reduced_rank_lml(
     b = sq * r
     chol, info = lapack.dpotrf(a.T, lower=1, clean=1, overwrite_a=1)
     if info != 0:
-        return -np.inf, (np.zeros(x.size) if gradient else None), None
+        return -np.inf, (np.zeros(x.size) if gradient else None)
     beta = lapack.dpotrs(chol, b, lower=1)[0]
     n = stats_e.n + stats_d.n
     yy = stats_e.yy / se + stats_d.yy / sd
@@ -315,12 +279,11 @@ def _reduced_rank_lml(
     logdet_a = 2.0 * float(np.sum(np.log(np.diag(chol))))
     lml = -0.5 * (yy - float(b @ beta)) - 0.5 * (logdet_a + logdet_d) - 0.5 * n * math.log(2.0 * math.pi)
     if not gradient:
-        return lml, None, None
+        return lml, None
     ainv, info = lapack.dpotri(chol, lower=1)
     ainv = ainv + ainv.T
     ainv[np.diag_indices_from(ainv)] *= 0.5
-    dls_all = -0.5 * (1.0 - np.diag(ainv) - beta**2)  # d lml / d log S_j, every column
-    dls = dls_all[: s.size]  # the kernel's columns
+    dls = (-0.5 * (1.0 - np.diag(ainv) - beta**2))[: s.size]  # d lml / d log S_j, the kernel's columns
     wx, wy = basis.frequencies(0), basis.frequencies(1)
     omega2 = (wx[:, None] ** 2 + wy[None, :] ** 2).ravel()
     grad = np.zeros(x.size)
@@ -342,7 +305,7 @@ def _reduced_rank_lml(
 
     grad[-2] = noise_grad(stats_e, se)
     grad[-1] = noise_grad(stats_d, sd)
-    return lml, grad, (None if extra_var is None else dls_all[s.size:].copy())
+    return lml, grad
 
 
 def _initial_variance(elevations: ElevationObs | None) -> float:
@@ -376,8 +339,6 @@ def fit_hyperparameters(
     max_rounds: int = 6,
     max_iter: int = 60,
     attitude_bias: AttitudeBias | None = None,
-    fit_mean_gradient_std: bool = False,
-    mean_gradient_std_bounds: tuple[float, float] = (1e-3, 2.0),
 ) -> HyperparameterFit:
     """Maximise the log marginal likelihood (eq 75) over variances, length scales and noise scales.
 
@@ -430,27 +391,12 @@ def fit_hyperparameters(
         the same ``attitude_bias`` (its knot values become extra columns of unit prior variance, whitened by
         the OU prior's Cholesky factor); its sigma and correlation length are held, not fitted. The slope
         noise scale then scales the white part only.
-    fit_mean_gradient_std : bool
-        Also fit the std of the plane gradient's prior (``mean_prior_std[1]``, the start value; needs
-        ``mean="plane"`` and ``mean_prior_std``): the likelihood depends on it through the marginalised
-        plane's prior covariance. With ``hyperprior.mean_gradient_std`` the fit is MAP in it too (with no
-        data it returns that prior's median). The result's ``mean_gradient_std`` holds the value.
-    mean_gradient_std_bounds : (low, high)
-        Its search box [m/m].
 
     Returns
     -------
     HyperparameterFit
     """
     design = _design(elevations, slopes)
-    g_lo, g_hi = mean_gradient_std_bounds
-    if fit_mean_gradient_std:
-        if mean != "plane" or mean_prior_std is None:
-            raise ValueError("fit_mean_gradient_std needs mean='plane' and mean_prior_std (its start value)")
-        if not (0 < g_lo < g_hi and math.isfinite(g_hi)):
-            raise ValueError(f"mean_gradient_std_bounds must be 0 < low < high < inf, got {mean_gradient_std_bounds!r}")
-        if not (math.isfinite(mean_prior_std[1]) and mean_prior_std[1] > 0):
-            raise ValueError(f"mean_prior_std[1] must be a finite number > 0 to fit it, got {mean_prior_std[1]!r}")
     if kernel is None:
         kernel = SquaredExponential(_initial_variance(elevations), math.sqrt(315.0))
     n_parts = len(kernel.parts)
@@ -480,59 +426,36 @@ def fit_hyperparameters(
         mu, prec = np.zeros(x0.size), np.zeros(x0.size)
     else:
         mu, prec = hyperprior.vectors(n_parts)
-    # the plane gradient prior's log std: one more parameter (after the free ones) when fitted
-    g_prior = hyperprior.mean_gradient_std if (hyperprior is not None and fit_mean_gradient_std) else None
-    lg0 = float(np.clip(math.log(mean_prior_std[1]), math.log(g_lo), math.log(g_hi))) if fit_mean_gradient_std else 0.0
-
-    def g_log_prior(lg: float) -> tuple[float, float]:
-        if g_prior is None:
-            return 0.0, 0.0
-        prec_g = 1.0 / g_prior.log_std**2
-        d = lg - math.log(g_prior.median)
-        return -0.5 * prec_g * d * d + 0.5 * math.log(prec_g / (2.0 * math.pi)), -prec_g * d
-
-    def prior_std_at(lg: float) -> tuple[float, float] | None:
-        return (mean_prior_std[0], math.exp(lg)) if fit_mean_gradient_std else mean_prior_std
 
     def result(x: FloatArray, objective: float, n_eval: int, success: bool, message: str,
-               log_std: tuple[float, ...] | None = None, lg: float = lg0,
-               lg_std: float | None = None) -> HyperparameterFit:
+               log_std: tuple[float, ...] | None = None) -> HyperparameterFit:
         lp = _log_prior(x, mu, prec)[0] if hyperprior is not None else 0.0
-        lp += g_log_prior(lg)[0]
         return HyperparameterFit(_kernel_from(x, n_parts), math.exp(x[-2]), math.exp(x[-1]), objective - lp,
-                                 n_eval, success, message, lp, log_std,
-                                 math.exp(lg) if fit_mean_gradient_std else None, lg_std)
-
-    nf = int(free.sum())
+                                 n_eval, success, message, lp, log_std)
 
     if solver == "exact":
         def negative(xf: FloatArray) -> float:
             x = x0.copy()
-            x[free] = xf[:nf]
-            lg = float(xf[nf]) if fit_mean_gradient_std else lg0
+            x[free] = xf
             try:
                 post = _exact_fit(design, _kernel_from(x, n_parts), mean_fn, math.exp(x[-2]), math.exp(x[-1]), 1e-8,
-                                  prior=_mean_prior(mean_fn, prior_std_at(lg)), bias=attitude_bias)
+                                  prior=_mean_prior(mean_fn, mean_prior_std), bias=attitude_bias)
             except np.linalg.LinAlgError:
                 return 1e300
             lp = _log_prior(x, mu, prec)[0] if hyperprior is not None else 0.0
-            return -(post.lml + lp + g_log_prior(lg)[0])
+            return -(post.lml + lp)
 
-        start, box = x0[free], list(zip(lo[free], hi[free]))
-        if fit_mean_gradient_std:
-            start, box = np.append(start, lg0), box + [(math.log(g_lo), math.log(g_hi))]
-        res = optimize.minimize(negative, start, method="L-BFGS-B", bounds=box, options={"maxiter": max_iter})
+        res = optimize.minimize(negative, x0[free], method="L-BFGS-B", bounds=list(zip(lo[free], hi[free])),
+                                options={"maxiter": max_iter})
         x = x0.copy()
-        x[free] = res.x[:nf]
-        lg = float(res.x[nf]) if fit_mean_gradient_std else lg0
-        return result(x, float(-res.fun), int(res.nfev), bool(res.success), str(res.message), lg=lg)
+        x[free] = res.x
+        return result(x, float(-res.fun), int(res.nfev), bool(res.success), str(res.message))
     if solver != "scalable":
         raise ValueError(f"solver must be 'exact' or 'scalable', got {solver!r}")
 
     region = design.bounds()
     n_eval = 0
     x = x0.copy()
-    lg = lg0
     lml = -np.inf
     success, message = False, "no round run"
     for _round in range(max_rounds):
@@ -551,7 +474,7 @@ def fit_hyperparameters(
             ne = design.n_e
             stats_e = _augmented_stats(stats_e, basis, design.xy_e, None, y[:ne], design.var_e, h_obs[:ne])
             stats_d = _augmented_stats(stats_d, basis, design.xy_d, design.u_d, y[ne:], design.var_d, h_obs[ne:])
-            extra = mean_prior.var.copy()
+            extra = mean_prior.var
         bounds = list(zip(lo, hi))
         for k, i in enumerate(l_idx):
             bounds[i] = (math.log(l_lo[k]), math.log(l_hi[k]))
@@ -561,34 +484,20 @@ def fit_hyperparameters(
             nonlocal n_eval
             n_eval += 1
             xx = x.copy()
-            xx[free] = xf[:nf]
-            ev = extra
-            if fit_mean_gradient_std:
-                ev = extra.copy()
-                ev[1:3] = math.exp(2.0 * float(xf[nf]))  # the plane's two gradient coefficients
-            value, grad, d_extra = _reduced_rank_lml(stats_e, stats_d, basis, xx, extra_var=ev)
+            xx[free] = xf
+            value, grad = reduced_rank_lml(stats_e, stats_d, basis, xx, extra_var=extra)
             if not np.isfinite(value):
                 return 1e300, np.zeros(xf.size)
             if hyperprior is not None:
                 lp, dlp = _log_prior(xx, mu, prec)
                 value, grad = value + lp, grad + dlp
-            out = grad[free]
-            if fit_mean_gradient_std:
-                # d lml / d log g = 2 (d lml / d log g^2) over both gradient columns
-                lpg, dlpg = g_log_prior(float(xf[nf]))
-                value += lpg
-                out = np.append(out, 2.0 * float(d_extra[1] + d_extra[2]) + dlpg)
-            return -value, -out
+            return -value, -grad[free]
 
         fb = [b for b, f in zip(bounds, free) if f]
         start = np.clip(x[free], [b[0] for b in fb], [b[1] for b in fb])
-        if fit_mean_gradient_std:
-            fb, start = fb + [(math.log(g_lo), math.log(g_hi))], np.append(start, lg)
         res = optimize.minimize(negative, start, jac=True, method="L-BFGS-B", bounds=fb,
                                 options={"maxiter": max_iter})
-        x[free] = res.x[:nf]
-        if fit_mean_gradient_std:
-            lg = float(res.x[nf])
+        x[free] = res.x
         lml, success, message = float(-res.fun), bool(res.success), str(res.message)
         ls = x[l_idx]
         moving = free[l_idx]
@@ -598,14 +507,8 @@ def fit_hyperparameters(
             break
     else:
         message = f"length scale still on the edge of the search range after {max_rounds} rounds"
-    log_std, lg_std = None, None
-    if laplace:
-        if fit_mean_gradient_std:
-            full = _laplace_log_std(negative, np.append(x[free], lg), np.append(free, True))
-            log_std, lg_std = full[:-1], full[-1]
-        else:
-            log_std = _laplace_log_std(negative, x[free], free)
-    return result(x, lml, n_eval, success, message, log_std, lg=lg, lg_std=lg_std)
+    log_std = _laplace_log_std(negative, x[free], free) if laplace else None
+    return result(x, lml, n_eval, success, message, log_std)
 
 
 def _laplace_log_std(negative, xf: FloatArray, free: NDArray[np.bool_], step: float = 1e-3) -> tuple[float, ...]:
