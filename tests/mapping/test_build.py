@@ -71,13 +71,62 @@ def test_attitude_model_from_the_config_widens_the_map_std_along_the_path():
     assert np.median(model.std[row] / plain.std[row]) > 1.2
 
 
-def test_attitude_model_needs_path_distances_and_a_single_map():
+def test_attitude_model_needs_path_distances():
     elev = _elev()
     from arcticnav.mapping import SlopeObs
 
     bare = SlopeObs(np.array([[10.0, 10.0], [20.0, 10.0]]), np.zeros((2, 2)), 1e-4)
     cfg = MappingConfig(attitude_sigma=0.0175, resolution_m=10.0)
-    with pytest.raises(ValueError, match="path_m"):
-        build_map(elev, bare, BOUNDS, config=cfg)
-    with pytest.raises(ValueError, match="tiled"):
-        build_map(elev, _path_slopes(), BOUNDS, config=cfg.model_copy(update={"tiled": True}))
+    for tiled in (False, True):
+        with pytest.raises(ValueError, match="path_m"):
+            build_map(elev, bare, BOUNDS, config=cfg.model_copy(update={"tiled": tiled}))
+        with pytest.raises(ValueError, match="path_m"):
+            build_map(elev, None, BOUNDS, config=cfg.model_copy(update={"tiled": tiled}))
+
+
+def test_tiled_map_with_the_attitude_model_follows_the_single_map():
+    distributed = pytest.importorskip("distributed")
+    elev, slopes = _elev().subset(np.arange(20)), _path_slopes()
+    cfg = MappingConfig(variance_m2=8.0, lengthscale_m=20.0, resolution_m=10.0, mean_prior_std=None,
+                        attitude_sigma=0.0175, tile_m=1000.0)
+    single, _ = build_map(elev, slopes, BOUNDS, config=cfg)
+    with distributed.Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
+        one, info = build_map(elev, slopes, BOUNDS, config=cfg.model_copy(update={"tiled": True}), client=c)
+        plain, _ = build_map(elev, slopes, BOUNDS, client=c,
+                             config=cfg.model_copy(update={"tiled": True, "attitude_sigma": None}))
+    # one tile covering the map is the single GP up to float32 rounding of its grids
+    assert info["tiled"] is True and info["n_tiles"] == 1 and info["tile_knots"] == [slopes.path_knots_m.size]
+    np.testing.assert_allclose(one.mean, single.mean, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(one.std, single.std, rtol=0, atol=1e-5)
+    row = 10  # y = 100-110 m: the cells along the path, where the marginalised tilt widens the std
+    assert np.median(np.asarray(one.std)[row] / np.asarray(plain.std)[row]) > 1.2
+
+
+def test_tiled_hyperparameter_fit_scores_the_attitude_model(monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    from arcticnav.mapping import AttitudeBias, hyperparameters
+
+    calls: list[dict] = []
+    real = hyperparameters.fit_hyperparameters
+
+    def spy(elevations, slopes, **kw):
+        fit = real(elevations, slopes, **kw)
+        calls.append({"slopes": slopes, "fit": fit, **kw})
+        return fit
+
+    monkeypatch.setattr(hyperparameters, "fit_hyperparameters", spy)
+    elev, slopes = _elev().subset(np.arange(200)), _path_slopes()
+    cfg = MappingConfig(variance_m2=8.0, lengthscale_m=20.0, resolution_m=10.0, mean_prior_std=None,
+                        attitude_sigma=0.0175, attitude_corr_m=25.0, tiled=True, tile_m=60.0, optimize=True,
+                        tile_overlap_m=10.0, tile_halo_m=10.0)
+    with distributed.Client(processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
+        _, info = build_map(elev, slopes, BOUNDS, config=cfg, client=c)
+    assert len(calls) == 1
+    call = calls[0]
+    assert call["attitude_bias"] == AttitudeBias(0.0175, 25.0)
+    # the fit box (120 m) holds part of the path: only the knots its slopes weigh on are kept
+    s = call["slopes"]
+    assert 0 < s.path_knots_m.size < slopes.path_knots_m.size
+    assert np.all(np.any(s.path_weights > 0, axis=0))
+    assert info["kernel"][0]["lengthscale_m"] == call["fit"].kernel.parts[0].lengthscale
+    assert info["slope_noise_scale"] == call["fit"].slope_noise_scale

@@ -4,6 +4,9 @@
 dask.distributed (:func:`arcticnav.mapping.tiled.tiled_map`) from the configuration, so that
 ``arcticnav map`` stays a thin front end: ``--tiled`` sets ``tiled=True``, ``--scheduler ADDRESS``
 sets ``scheduler`` (a running dask scheduler; default a LocalCluster of ``n_workers`` processes).
+The attitude-bias model (``attitude_sigma``, ``attitude_corr_m``) works with both: the tiled map
+marginalises it per tile, and its hyperparameter fit (on one tile-sized box) includes it, as the single
+GP's fit does.
 
 Core code: no file I/O (the tiled map may memory-map its output under ``out_dir``), no plotting.
 """
@@ -72,8 +75,6 @@ def build_map(
         return grid, {"kernel": _kernel_info(gp.kernel_), "elevation_noise_scale": gp.elevation_noise_scale_,
                       "slope_noise_scale": gp.slope_noise_scale_, "seconds": time.perf_counter() - t0,
                       "tiled": False}
-    if cfg.attitude_sigma is not None:
-        raise ValueError("the tiled map has no attitude-bias model yet: set attitude_sigma to None with tiled")
     from arcticnav.mapping.tiled import tiled_map
 
     kernel, se, sd = gp.kernel, cfg.elevation_noise_scale, cfg.slope_noise_scale
@@ -86,12 +87,16 @@ def build_map(
         box = fit_subset_bounds(elevations, 2.0 * cfg.tile_m)
         e_sub = elevations.subset(_inside(elevations.xy, box))
         s_sub = None if slopes is None else _subset_or_none(slopes, box)
+        if s_sub is not None and gp.attitude_bias is not None:
+            s_sub = s_sub.with_used_knots()  # the box's stretch of path only (the exact OU marginal)
+        # the fit scores the map's model: with the attitude bias, as the single GP's fit does
         fit = fit_hyperparameters(e_sub, s_sub, kernel=kernel, mean=cfg.mean, elevation_noise_scale=se,
-                                  slope_noise_scale=sd)
+                                  slope_noise_scale=sd, attitude_bias=gp.attitude_bias)
         kernel, se, sd = fit.kernel, fit.elevation_noise_scale, fit.slope_noise_scale
     grid, info = tiled_map(elevations, slopes, bounds, res, kernel=kernel, tile_m=cfg.tile_m,
                            overlap_m=cfg.tile_overlap_m, halo_m=cfg.tile_halo_m, elevation_noise_scale=se,
-                           slope_noise_scale=sd, mean=cfg.mean, return_std=return_std, client=client,
+                           slope_noise_scale=sd, mean=cfg.mean, attitude_bias=gp.attitude_bias,
+                           return_std=return_std, client=client,
                            scheduler=cfg.scheduler, n_workers=cfg.n_workers,
                            memory_limit=cfg.worker_memory_limit, out_dir=out_dir, progress=progress)
     info.update({"kernel": _kernel_info(kernel), "elevation_noise_scale": se, "slope_noise_scale": sd,

@@ -486,6 +486,25 @@ class SlopeObs:
         return SlopeObs(self.xy[m], var=np.asarray(self.var)[m], direction=self.direction[m],
                         value=self.value[m], **path)
 
+    def with_used_knots(self) -> SlopeObs:
+        """The same observations with the path design cut to the knots their rows carry weight on.
+
+        The attitude bias's prior on a subset of knots is the exact marginal of its prior on all of them
+        (:meth:`AttitudeBias.covariance` at the kept knots), and a knot no row weighs on does not enter any
+        observation, so the model is unchanged and the bias columns shrink from all K knots to the used ones
+        (e.g. a tile's stretch of path after :meth:`subset`). ``SlopeObs`` keeps K >= 2: where fewer are
+        used, the next knot (a zero column) is kept too. Without a path design: ``self``.
+        """
+        if self.path_weights is None or self.path_knots_m is None:
+            return self
+        used = np.flatnonzero(np.any(self.path_weights > 0, axis=0))
+        if used.size < 2:
+            first = int(used[0]) if used.size else 0
+            used = np.array([first, first + 1] if first + 1 < self.path_knots_m.size else [first - 1, first])
+        if used.size == self.path_knots_m.size:
+            return self
+        return replace(self, path_knots_m=self.path_knots_m[used], path_weights=self.path_weights[:, used])
+
 
 @dataclass(frozen=True)
 class AttitudeBias:

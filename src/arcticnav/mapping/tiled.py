@@ -8,6 +8,13 @@ seams are continuous. One mean plane, fitted to all elevations, is shared by eve
 tiling, added back after), so tiles agree on the regional trend. The std is blended as
 ``sqrt(sum w sigma^2)`` (an approximation at the seams).
 
+With ``attitude_bias=`` (:class:`arcticnav.mapping.gp.AttitudeBias`, round 7) each tile's GP marginalises
+the rover's along-path attitude bias in its own slopes, as one GP does: a tile gets the slopes of its data
+box with their path design restricted to those rows and cut to the knots the rows weigh on
+(:meth:`SlopeObs.with_used_knots`, the exact OU marginal of those knots), so a tile's bias columns are
+bounded by its own samples, not by the path's length. Tiles stay independent: the bias is correlated
+across tiles in truth, but each tile integrates it out alone.
+
 Tiles run in parallel on ``dask.distributed`` (optional dependency: ``pip install "dask[distributed]"``):
 a ``LocalCluster`` by default, or any scheduler by address. Each task gets only its tile's observations
 and returns its tile's float32 grids; the driver accumulates them into (optionally disk-backed) arrays,
@@ -28,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.mapping.gp import (
+    AttitudeBias,
     ElevationObs,
     GridPrediction,
     Kernel,
@@ -65,6 +73,7 @@ class TileResult:
     n_obs: int
     n_basis: int
     seconds: float
+    n_knots: int = 0  # attitude-bias knots marginalised by the tile (0 without the model)
 
 
 def plan_tiles(
@@ -127,11 +136,14 @@ def fit_tile(
     basis_factor: float = 4.5,
     return_std: bool = True,
     blas_threads: int | None = 1,
+    attitude_bias: AttitudeBias | None = None,
 ) -> TileResult:
     """Fit one tile's GP (zero mean: residuals about the shared plane) and predict its window.
 
     ``elevations``/``slopes`` are already restricted to the tile's data box (or None). With no
-    observations the tile is the prior (0 mean, ``sqrt(variance)`` std).
+    observations the tile is the prior (0 mean, ``sqrt(variance)`` std). ``attitude_bias``: marginalise
+    the attitude bias of the slopes (they need their path design, cut to the tile's knots, see
+    :func:`tiled_map`).
     """
     t0 = time.perf_counter()
     ctx: Any
@@ -151,12 +163,15 @@ def fit_tile(
             return TileResult(tile, mean, std, 0, 0, time.perf_counter() - t0)
         gp = TerrainGP(kernel, mean="zero", solver="scalable", domain=tile.extended,
                        elevation_noise_scale=elevation_noise_scale, slope_noise_scale=slope_noise_scale,
-                       basis_factor=basis_factor)
+                       basis_factor=basis_factor, attitude_bias=attitude_bias)
         gp.fit(elevations=elevations, slopes=slopes)
         grid = gp.predict_grid(tile.extended, resolution_m, return_std=return_std)
         std = None if grid.std is None else grid.std.astype(np.float32)
+        n_knots = 0
+        if attitude_bias is not None and slopes is not None and slopes.path_knots_m is not None:
+            n_knots = int(slopes.path_knots_m.size)
         return TileResult(tile, grid.mean.astype(np.float32), std, n_obs, int(gp.n_basis or 0),
-                          time.perf_counter() - t0)
+                          time.perf_counter() - t0, n_knots)
 
 
 class _Null:
@@ -167,7 +182,13 @@ class _Null:
         return None
 
 
-def _tile_inputs(tile: Tile, elev: ElevationObs | None, slopes: SlopeObs | None, plane) -> tuple:
+def _tile_inputs(tile: Tile, elev: ElevationObs | None, slopes: SlopeObs | None, plane, *,
+                 with_path: bool = False) -> tuple[ElevationObs | None, SlopeObs | None]:
+    """A tile's observations (those in its data box) as residuals about the shared plane.
+
+    ``with_path``: keep the slopes' attitude-bias design, restricted to the tile's rows and cut to the
+    knots they weigh on (:meth:`SlopeObs.with_used_knots`); otherwise it is dropped (unused by the tile).
+    """
     e = s = None
     if elev is not None:
         m = _select(elev.xy, tile.data)
@@ -177,11 +198,15 @@ def _tile_inputs(tile: Tile, elev: ElevationObs | None, slopes: SlopeObs | None,
         m = _select(slopes.xy, tile.data)
         if m.any():
             sub = slopes.subset(m)
+            path: dict = {}
+            if with_path and sub.path_weights is not None:
+                sub = sub.with_used_knots()
+                path = {"path_knots_m": sub.path_knots_m, "path_weights": sub.path_weights}
             if sub.dzdxy is not None:
-                s = SlopeObs(sub.xy, sub.dzdxy - plane.gradient, sub.var)
+                s = SlopeObs(sub.xy, sub.dzdxy - plane.gradient, sub.var, **path)
             else:
                 s = SlopeObs(sub.xy, var=sub.var, direction=sub.direction,
-                             value=sub.value - sub.direction @ plane.gradient)
+                             value=sub.value - sub.direction @ plane.gradient, **path)
     return e, s
 
 
@@ -198,6 +223,7 @@ def tiled_map(
     elevation_noise_scale: float = 1.0,
     slope_noise_scale: float = 1.0,
     mean: str = "plane",
+    attitude_bias: AttitudeBias | None = None,
     return_std: bool = True,
     client: Any = None,
     scheduler: str | None = None,
@@ -217,6 +243,10 @@ def tiled_map(
     overlap_m : blend zone on each side of a core [m]; default 3 x the longest length scale.
     halo_m : extra data margin [m]; default 3 x the longest length scale.
     mean : {"plane", "constant", "zero"} shared mean surface.
+    attitude_bias : AttitudeBias, optional
+        Marginalise the rover's along-path attitude bias in the slopes, each tile on its own stretch of
+        path (needs ``slopes`` with a path design: ``SlopeObs.path_knots_m`` / ``path_weights``). The same
+        sigma and correlation length in every tile; None (default): the diagonal noise model.
     client : a ``distributed.Client`` to use; else ``scheduler`` (address of a running scheduler);
         else a new ``LocalCluster`` of ``n_workers`` single-threaded processes with ``memory_limit``.
     out_dir : folder for disk-backed ``mean.npy``/``std.npy`` (float32 memmaps); None: in memory.
@@ -226,8 +256,14 @@ def tiled_map(
     -------
     (GridPrediction, info)
         The blended map (float32 arrays, possibly memmaps) and ``info``: tile count, per-tile seconds,
-        observations and basis sizes, workers' peak RSS [MB], wall time.
+        observations, basis sizes and attitude-bias knots, workers' peak RSS [MB], wall time.
     """
+    if attitude_bias is not None:
+        if not isinstance(attitude_bias, AttitudeBias):
+            raise ValueError(f"attitude_bias must be an AttitudeBias or None, got {type(attitude_bias).__name__}")
+        if slopes is not None and slopes.path_weights is None:
+            raise ValueError("attitude_bias needs slope observations with a path design (SlopeObs.path_knots_m and "
+                             "path_weights, e.g. from grid_slopes(..., path_m=...) or slope_path_design)")
     design = _design(elevations, slopes)
     plane = _fit_mean(design, mean)
     long_l = kernel.max_lengthscale
@@ -260,17 +296,17 @@ def tiled_map(
             client = Client(own_cluster)
     t0 = time.perf_counter()
     info: dict = {"n_tiles": len(tiles), "tile_m": tile_m, "overlap_m": overlap, "halo_m": halo,
-                  "tile_seconds": [], "tile_obs": [], "tile_basis": []}
+                  "tile_index": [], "tile_seconds": [], "tile_obs": [], "tile_basis": [], "tile_knots": []}
     try:
         from distributed import as_completed
 
         futures = []
         for tile in tiles:
-            e, s = _tile_inputs(tile, elevations, slopes, plane)
+            e, s = _tile_inputs(tile, elevations, slopes, plane, with_path=attitude_bias is not None)
             futures.append(client.submit(fit_tile, tile, e, s, kernel=kernel, resolution_m=resolution_m,
                                          elevation_noise_scale=elevation_noise_scale,
                                          slope_noise_scale=slope_noise_scale, return_std=return_std,
-                                         pure=False))
+                                         attitude_bias=attitude_bias, pure=False))
         for done, fut in enumerate(as_completed(futures), start=1):
             res: TileResult = fut.result()
             fut.release()
@@ -282,9 +318,11 @@ def tiled_map(
             acc_w[r0:r1, c0:c1] += w
             if acc_v is not None and res.std is not None:
                 acc_v[r0:r1, c0:c1] += w * res.std**2
+            info["tile_index"].append(t.index)
             info["tile_seconds"].append(res.seconds)
             info["tile_obs"].append(res.n_obs)
             info["tile_basis"].append(res.n_basis)
+            info["tile_knots"].append(res.n_knots)
             if progress is not None:
                 progress(done, len(tiles))
         peaks = client.run(_peak_rss_mb)
