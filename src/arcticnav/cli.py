@@ -113,6 +113,77 @@ def sim_record(
         )
 
 
+@contextmanager
+def _stage_progress() -> Iterator:
+    """One rich progress bar per stage; yields ``update(stage, fraction)``."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    with Progress(
+        TextColumn("{task.description:<14}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
+    ) as bar:
+        tasks: dict[str, object] = {}
+
+        def update(stage: str, fraction: float) -> None:
+            if stage not in tasks:
+                for earlier in tasks.values():  # a new stage: the earlier ones are done
+                    bar.update(earlier, completed=1.0)
+                tasks[stage] = bar.add_task(stage, total=1.0)
+            bar.update(tasks[stage], completed=fraction)
+
+        yield update
+        for task in tasks.values():
+            bar.update(task, completed=1.0)
+
+
+def _stack_config(config_file: Path | None):
+    from pydantic import ValidationError
+
+    from arcticnav.config import StackConfig, load_yaml
+
+    if config_file is None:
+        return StackConfig()
+    try:
+        return load_yaml(config_file, StackConfig)
+    except ValidationError as exc:  # one line naming the field, not pydantic's multi-line report
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise ValueError(f"{config_file}: {where}: {first['msg']} (StackConfig, docs/pipeline.md)") from None
+
+
+def _echo_stack_summary(summary: dict, out: Path) -> None:
+    loc, roi, mp = summary["localization"], summary["roi"], summary["map"]
+    typer.echo(f"localization: {loc['frames']} poses, {loc['landmarks']} landmarks, {loc['gps_fixes']} GPS fixes "
+               f"-> {out}/trajectory.tum, trajectory_smoothed.tum, landmarks.csv")
+    typer.echo(f"region of interest: {roi['frames']} frames ({roi['degraded_frames']} degraded) -> horizon_rows.npz, "
+               "roi_contact_sheet.png")
+    if mp.get("written"):
+        typer.echo(f"terrain map: {mp['cells'][0]} x {mp['cells'][1]} cells of {mp['resolution_m']:g} m from "
+                   f"{mp['elevations']} elevations ({mp['elevation_source']}) and {mp['slope_nodes']} slope nodes "
+                   f"-> map.tif, map.png, elevations.csv, slopes.csv")
+    for what, why in summary.get("skipped", {}).items():
+        typer.echo(f"skipped {what}: {why}", err=True)
+    t = summary["timings_s"]
+    typer.echo("timings [s]: " + ", ".join(f"{k.removesuffix('_s')} {v:.1f}" for k, v in t.items()))
+
+
+@app.command("run")
+def run_stack_command(
+    ctx: typer.Context,
+    traverse: Annotated[Path, typer.Argument(help="recorded traverse (folder with traverse.yaml, or the bag)")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("out/run"),
+    config_file: Annotated[Path | None, typer.Option("--config", help="StackConfig YAML")] = None,
+) -> None:
+    """The whole stack on a recorded traverse: localization, region of interest, slopes, terrain map."""
+    with _domain_errors(ctx):
+        from arcticnav.pipeline import run_stack
+
+        cfg = _stack_config(config_file)
+        with _stage_progress() as update:
+            summary = run_stack(traverse, out, config=cfg, on_progress=update)
+        _echo_stack_summary(summary, out)
+
+
 @app.command()
 def demo(
     ctx: typer.Context,
@@ -121,24 +192,39 @@ def demo(
     world: str = "hummocky",
     weather: str = "overcast",
     seed: int = 0,
+    config_file: Annotated[Path | None, typer.Option("--config", help="StackConfig YAML for the stack run")] = None,
 ) -> None:
-    """The main job on the embedded default world: simulate, record, and draw the traverse."""
+    """The main job on the embedded default world: simulate a traverse, run the stack on it, score it."""
     with _domain_errors(ctx):
+        import time
+
         from arcticnav.eval.sim_figures import contact_sheet, traverse_map
+        from arcticnav.eval.stack import report_table, score_stack
+        from arcticnav.pipeline import run_stack
         from arcticnav.sim.record import record_traverse
 
+        t0 = time.perf_counter()
         cfg = _sim_config(
             config_file=None, world=world, weather=weather, seed=seed, duration=duration, gps_model="markov",
             gps_sigma=10.0,
         )
+        stack_cfg = _stack_config(config_file)
         traverse = out / "traverse"
         with _progress(f"simulating {cfg.duration_s:.0f} s on {cfg.world} / {cfg.weather}") as update:
             summary = record_traverse(cfg, traverse, path="switchback", overwrite=True, progress=update)
         sheet = contact_sheet(traverse, out / "contact_sheet.png")
         top = traverse_map(traverse, out / "map.png")
-        typer.echo(f"traverse: {traverse} ({summary.frames} frames, {summary.distance_m:.1f} m)")
-        typer.echo(f"contact sheet: {sheet}")
-        typer.echo(f"map: {top}")
+        typer.echo(f"traverse: {traverse} ({summary.frames} frames, {summary.distance_m:.1f} m); "
+                   f"truth figures: {sheet}, {top}")
+        stack_out = out / "stack"
+        with _stage_progress() as update:
+            stack_summary = run_stack(traverse, stack_out, config=stack_cfg, on_progress=update)
+        _echo_stack_summary(stack_summary, stack_out)
+        with _progress("scoring against the truth") as update:
+            report = score_stack(traverse, stack_out, out_path=out / "report.json")
+            update(1.0)
+        typer.echo(report_table(report))
+        typer.echo(f"report: {out / 'report.json'} (demo took {time.perf_counter() - t0:.0f} s)")
 
 
 @app.command()

@@ -497,3 +497,59 @@ class MappingConfig(_Model):
     scheduler: str | None = Field(None, description="dask scheduler address; None: a LocalCluster")
     n_workers: int = Field(2, ge=1, description="LocalCluster worker processes (one thread each)")
     worker_memory_limit: str = Field("4GiB", description="LocalCluster memory limit per worker")
+
+
+class StackConfig(_Model):
+    """The whole stack on one recorded traverse (``arcticnav run``, :func:`arcticnav.pipeline.run_stack`).
+
+    Localization (particle filter + GPS smoother), then per camera frame the region of interest (ground-mode
+    horizon, thesis 3.1) and the dense slope field inside it (3.2) projected to world slope samples
+    (eqs 64-73), then the terrain map (chapter 5) from the SLAM landmarks (eq 63; the selection rules are
+    ``mapping.landmark_*``) and the gridded slopes (``mapping.slope_grid_*``) with the along-path
+    attitude-error model (``mapping.attitude_sigma``, ``attitude_corr_m``). docs/pipeline.md.
+    """
+
+    seed: int = Field(0, description="random seed of the particle filter")
+    localization: LocalizationConfig = Field(
+        LocalizationConfig(), description="the filter; its rated GPS sigma is the traverse's own unless set here"
+    )
+    pose_source: Literal["smoothed", "live"] = Field(
+        "smoothed", description="pose of each frame for the ROI and the slopes: the whole-log smoothed "
+        "estimate (every fix informs every pose) or the causal filter's",
+    )
+    frame_stride: int = Field(1, ge=1, description="run the ROI and the slopes on every k-th camera frame")
+    slope_stride_px: int = Field(8, ge=1, description="slope field sampled every this many pixels [px]")
+    slope_min_range_m: float = Field(1.5, ge=0, description="slope samples nearer than this are dropped [m]")
+    slope_max_range_m: float = Field(
+        15.0, gt=0, description="slope samples farther than this are dropped (flat-ground projection error) [m]"
+    )
+    slope_along_ray_std: float = Field(
+        0.1, ge=0, description="prior std of the unobserved slope along the ray (eqs 64-66) [m/m]"
+    )
+    slope_sigma_floor_deg: float = Field(
+        1.0, ge=0, description="lower bound of a slope sample's std, added in quadrature to the model's [deg]"
+    )
+    slope_knot_spacing_m: float = Field(5.0, gt=0, description="knots of the attitude bias along the path [m]")
+    min_landmarks: int = Field(
+        3, ge=1, description="fewer selected landmarks: the map's elevations fall back to `elevation_fallback`"
+    )
+    min_slope_nodes: int = Field(3, ge=1, description="fewer gridded slope nodes: the map uses no slopes")
+    elevation_fallback: Literal["path", "skip"] = Field(
+        "path", description="with too few landmarks: 'path' anchors the map on the ground under the "
+        "estimated path (GPS-fused height, its variance), 'skip' writes no map",
+    )
+    path_elevation_spacing_m: float = Field(
+        5.0, gt=0, description="spacing of the path's ground-height observations (fallback) [m]"
+    )
+    map_margin_m: float = Field(100.0, ge=0, description="map extent beyond the path's bounding box [m]")
+    mapping: MappingConfig = Field(
+        MappingConfig(resolution_m=2.0, attitude_sigma=0.0175, attitude_corr_m=20.0, slope_error_correlation=0.5),
+        description="the GP map (cell size, kernel, solver, landmark and slope-grid rules, attitude model); "
+        "slope_error_correlation: the error share common to a node's samples (one frame's samples overlap in "
+        "their texture windows and share its pose)",
+    )
+    gps_height_correlation_s: float = Field(
+        300.0, gt=0, description="time over which the receiver's error stays correlated [s]: the map's datum "
+        "(height) and placement std are the fixes' std / sqrt(max(1, duration / this)), added to band 2",
+    )
+    contact_sheet_frames: int = Field(8, ge=0, description="ROI overlays on the contact sheet (0: none)")

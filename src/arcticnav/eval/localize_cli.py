@@ -10,38 +10,17 @@ ellipses, GPS fixes, landmarks coloured by height) and ``summary.json``.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from arcticnav.config import LocalizationConfig, load_yaml
 from arcticnav.io.bag import open_traverse
 from arcticnav.io.trajectory import write_landmarks_csv, write_tum
+from arcticnav.localization.traverse import localization_config, localize_frames
 from arcticnav.types import LandmarkMap, Trajectory
 
-
-def localization_config(config_file: Path | None, *, particles: int | None, gps_sigma_m: float | None,
-                        traverse_gps_sigma_m: float) -> LocalizationConfig:
-    """The filter's configuration: a YAML file (or the defaults), then the command-line overrides.
-
-    The rated GPS sigma comes from ``--gps-sigma``, else the file, else the traverse's own metadata
-    (``gps_sigma_rated_m``, recorded by the simulator or the logger), else the default 10 m.
-    """
-    base = load_yaml(config_file, LocalizationConfig) if config_file is not None else LocalizationConfig()
-    update: dict = {}
-    if particles is not None:
-        if particles < 1:
-            raise ValueError(f"--particles must be >= 1, got {particles}")
-        update["particles"] = particles
-    if gps_sigma_m is not None:
-        if not gps_sigma_m > 0:
-            raise ValueError(f"--gps-sigma must be positive, got {gps_sigma_m}")
-        update["gps_sigma_rated_m"] = gps_sigma_m
-    elif config_file is None and math.isfinite(traverse_gps_sigma_m) and traverse_gps_sigma_m > 0:
-        update["gps_sigma_rated_m"] = traverse_gps_sigma_m
-    return base.model_copy(update=update)
+__all__ = ["localization_config", "map_figure", "run_localize_cli"]  # localization_config: re-exported
 
 
 def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmarks: LandmarkMap, *,
@@ -82,36 +61,23 @@ def map_figure(path: Path, trajectory: Trajectory, gps_xy_m: np.ndarray, landmar
 def run_localize_cli(traverse_path: Path, out_dir: Path, *, particles: int | None = None,
                      gps_sigma_m: float | None = None, config_file: Path | None = None, seed: int = 0,
                      on_progress: Callable[[float], None] | None = None) -> dict:
-    """Localize one traverse and write the outputs; returns the summary written to ``summary.json``."""
-    from arcticnav.localization.particle_filter import localize
-    from arcticnav.localization.smoother import fuse_gps
+    """Localize one traverse and write the outputs; returns the summary written to ``summary.json``.
 
+    The estimation is :func:`arcticnav.localization.traverse.localize_frames` (sensors only); this
+    function resolves the configuration and writes the files.
+    """
     traverse = open_traverse(traverse_path)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config = localization_config(config_file, particles=particles, gps_sigma_m=gps_sigma_m,
                                  traverse_gps_sigma_m=traverse.gps_sigma_rated_m)
-    n = max(len(traverse), 1)
-    gps: list[np.ndarray] = []
-    fixes: list = []
-
-    def frames():
-        for frame in traverse:
-            gps.extend(f.position_enu_m[:2] for f in frame.gps if f.valid and np.all(np.isfinite(f.position_enu_m)))
-            fixes.extend(frame.gps)
-            yield frame
-
-    def progress(index: int) -> None:
-        if on_progress is not None:
-            on_progress(min(1.0, (index + 1) / n))
-
-    result = localize(frames(), config, rng=np.random.default_rng(seed), on_frame=progress)
+    loc = localize_frames(traverse, config, rng=np.random.default_rng(seed), n_frames=len(traverse),
+                          on_progress=on_progress)
+    result, smoothed = loc.slam, loc.fusion
     write_tum(out / "trajectory.tum", result.trajectory)
-    smoothed = fuse_gps(result.odometric, fixes, config, compass=result.diagnostics.get("compass"))
     write_tum(out / "trajectory_smoothed.tum", smoothed.smoothed)
     write_landmarks_csv(out / "landmarks.csv", result.landmarks)
-    gps_xy = np.array(gps).reshape(-1, 2)
-    map_figure(out / "map.png", result.trajectory, gps_xy, result.landmarks,
+    map_figure(out / "map.png", result.trajectory, loc.gps_xy_m, result.landmarks,
                title=f"{Path(traverse_path).name}: {config.particles} particles", smoothed=smoothed.smoothed)
     ms = np.asarray(result.diagnostics.get("ms_per_frame", []), dtype=float)
     summary = {

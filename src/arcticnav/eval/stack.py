@@ -1,0 +1,191 @@
+"""Score what the stack (:func:`arcticnav.pipeline.run_stack`) produced on a simulated traverse against its truth.
+
+The only place of the end-to-end run that reads ground truth: ``/truth/pose``, ``/truth/ground_mask`` and
+the traverse's ``terrain.tif``. :func:`score_stack` writes ``report.json``; :func:`report_table` gives the
+short table ``arcticnav demo`` prints.
+
+Metrics
+-------
+- trajectory: horizontal position RMS [m] of the live filter, the smoothed estimate and GPS alone (the
+  latest fix, :func:`arcticnav.localization.baselines.gps_only`), no alignment (GPS fixes the frame);
+- horizon: per-frame % of misclassified pixels of the ROI against the true ground mask (median, mean,
+  95th percentile) and the share of degraded frames;
+- map: RMS of mean - truth and the share of cells with |mean - truth| <= 2 std, within the sensed corridor
+  (cells within ``corridor_m`` of the true path) and over the whole map (cells inside the true DEM); also
+  the corridor RMS after removing the mean offset (the map's relief; its datum is the GPS-fused height).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["horizon_masks_from_rows", "map_errors", "report_table", "score_stack"]
+
+
+def horizon_masks_from_rows(rows: FloatArray, height_px: int) -> NDArray[np.bool_]:
+    """(H, W) ground mask of one frame's horizon rows (True at and below the first ground row)."""
+    r = np.asarray(rows, np.float64)
+    r = np.where(np.isfinite(r), r, height_px)
+    return np.arange(height_px)[:, None] >= r[None, :]
+
+
+def map_errors(mean_m: FloatArray, std_m: FloatArray, truth_m: FloatArray, where: NDArray[np.bool_], *,
+               datum_sigma_m: float = 0.0) -> dict[str, Any]:
+    """Errors of a map over the cells ``where``.
+
+    ``rms_m`` and ``coverage_2std`` (share of cells with |mean - truth| <= 2 std) are absolute: the map's
+    ``std_m`` includes the datum's ``datum_sigma_m``. ``relief_rms_m`` and ``relief_coverage_2std`` remove
+    the mean error over ``where`` (the datum offset) and use the relief std ``sqrt(std^2 - datum^2)``.
+    """
+    ok = where & np.isfinite(mean_m) & np.isfinite(std_m) & np.isfinite(truth_m)
+    if not ok.any():
+        return {"cells": 0, "rms_m": None, "coverage_2std": None, "bias_m": None, "relief_rms_m": None,
+                "relief_coverage_2std": None, "std_median_m": None, "relief_std_median_m": None}
+    err = mean_m[ok] - truth_m[ok]
+    relief_std = np.sqrt(np.maximum(std_m[ok] ** 2 - datum_sigma_m**2, 0.0))
+    relief_err = err - np.mean(err)
+    return {
+        "cells": int(ok.sum()),
+        "rms_m": float(np.sqrt(np.mean(err**2))),
+        "coverage_2std": float(np.mean(np.abs(err) <= 2.0 * std_m[ok])),
+        "bias_m": float(np.mean(err)),
+        "relief_rms_m": float(np.std(err)),
+        "relief_coverage_2std": float(np.mean(np.abs(relief_err) <= 2.0 * relief_std)),
+        "std_median_m": float(np.median(std_m[ok])),
+        "relief_std_median_m": float(np.median(relief_std)),
+    }
+
+
+def _trajectory_scores(traverse_dir: Path, stack_dir: Path) -> dict[str, Any]:
+    from arcticnav.eval.localization import ape, load_sensor_frames, load_truth
+    from arcticnav.io.trajectory import read_tum
+    from arcticnav.localization.baselines import gps_only
+
+    truth = load_truth(traverse_dir)
+    estimates = {"live": read_tum(stack_dir / "trajectory.tum"),
+                 "smoothed": read_tum(stack_dir / "trajectory_smoothed.tum"),
+                 "gps_only": gps_only(load_sensor_frames(traverse_dir))}
+    out: dict[str, Any] = {}
+    for name, est in estimates.items():
+        stats = ape(est, truth, horizontal=True)
+        out[name] = {"rms_xy_m": stats["rmse"], "median_xy_m": stats["median"], "max_xy_m": stats["max"],
+                     "frames": stats["n"]}
+    return out
+
+
+def _horizon_scores(traverse_dir: Path, stack_dir: Path) -> dict[str, Any]:
+    from arcticnav.eval.roi import frame_errors
+    from arcticnav.io.bag import ground_truth
+
+    data = np.load(stack_dir / "horizon_rows.npz")
+    t_s, rows, height = data["t_s"], data["rows"], int(data["height_px"])
+    pct, row_err = [], []
+    j = 0
+    for truth in ground_truth(traverse_dir):
+        while j < len(t_s) and t_s[j] < truth.t_s - 1e-6:
+            j += 1
+        if j >= len(t_s):
+            break
+        if abs(t_s[j] - truth.t_s) > 1e-6:
+            continue
+        p, r = frame_errors(horizon_masks_from_rows(rows[j], height), truth.ground_mask, truth.horizon_rows)
+        pct.append(p)
+        row_err.append(r)
+        j += 1
+    v = np.asarray(pct)
+    return {
+        "frames": int(v.size),
+        "misclassified_pct_median": float(np.median(v)) if v.size else None,
+        "misclassified_pct_mean": float(np.mean(v)) if v.size else None,
+        "misclassified_pct_p95": float(np.percentile(v, 95)) if v.size else None,
+        "row_error_px_median": float(np.nanmedian(row_err)) if v.size else None,
+        "degraded_fraction": float(np.mean(data["degraded"])) if len(data["degraded"]) else None,
+    }
+
+
+def _map_scores(traverse_dir: Path, stack_dir: Path, *, corridor_m: float, datum_sigma_m: float) -> dict[str, Any]:
+    from scipy.spatial import cKDTree
+
+    from arcticnav.eval.localization import load_truth
+    from arcticnav.io.geotiff import read_map_tif, read_terrain_tif
+
+    tif = stack_dir / "map.tif"
+    if not tif.exists():
+        return {"written": False}
+    m = read_map_tif(tif)
+    terrain = read_terrain_tif(traverse_dir / "terrain.tif")
+    xmin, _xmax, _ymin, ymax = m.bounds
+    ny, nx = m.mean_m.shape
+    xs = xmin + m.resolution_m * (0.5 + np.arange(nx))
+    ys = ymax - m.resolution_m * (0.5 + np.arange(ny))
+    gx, gy = np.meshgrid(xs, ys)
+    inside = terrain.contains(gx.ravel(), gy.ravel()).reshape(gx.shape)
+    truth = np.full(gx.shape, np.nan)
+    truth[inside] = terrain.elevation(gx[inside], gy[inside])
+    path = load_truth(traverse_dir).position_m[:, :2]
+    dist = cKDTree(path).query(np.column_stack([gx.ravel(), gy.ravel()]))[0].reshape(gx.shape)
+    std = m.std_m if m.std_m is not None else np.full(gx.shape, np.nan)
+    d = datum_sigma_m
+    return {"written": True, "corridor_m": corridor_m, "datum_sigma_m": d,
+            "corridor": map_errors(m.mean_m, std, truth, dist <= corridor_m, datum_sigma_m=d),
+            "whole_map": map_errors(m.mean_m, std, truth, np.ones_like(inside), datum_sigma_m=d),
+            "beyond_corridor": map_errors(m.mean_m, std, truth, dist > corridor_m, datum_sigma_m=d)}
+
+
+def score_stack(traverse_dir: str | Path, stack_dir: str | Path, *, out_path: str | Path | None = None,
+                corridor_m: float = 15.0) -> dict[str, Any]:
+    """Score the stack's outputs in ``stack_dir`` against the truth of ``traverse_dir``; writes ``report.json``.
+
+    Returns the report: ``trajectory`` (live, smoothed, gps_only), ``horizon``, ``map`` and the stack's own
+    ``summary`` (counts and timings).
+    """
+    traverse_dir, stack_dir = Path(traverse_dir), Path(stack_dir)
+    summary_path = stack_dir / "summary.json"
+    if not summary_path.exists():
+        raise ValueError(f"{stack_dir} holds no summary.json: run the stack first (arcticnav run)")
+    summary = json.loads(summary_path.read_text())
+    datum = float(summary.get("map", {}).get("datum_sigma_m") or 0.0)
+    report = {
+        "traverse": str(traverse_dir),
+        "stack_out": str(stack_dir),
+        "trajectory": _trajectory_scores(traverse_dir, stack_dir),
+        "horizon": _horizon_scores(traverse_dir, stack_dir),
+        "map": _map_scores(traverse_dir, stack_dir, corridor_m=corridor_m, datum_sigma_m=datum),
+        "summary": summary,
+    }
+    path = Path(out_path) if out_path is not None else stack_dir / "report.json"
+    path.write_text(json.dumps(report, indent=2))
+    return report
+
+
+def _fmt(value: Any, spec: str = ".2f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def report_table(report: dict[str, Any]) -> str:
+    """A short plain-text table of the report (what ``arcticnav demo`` prints)."""
+    tr, hz, mp = report["trajectory"], report["horizon"], report["map"]
+    lines = ["trajectory, horizontal RMS vs truth [m]:"]
+    lines += [f"  {name:<10} {_fmt(tr[name]['rms_xy_m'])}" for name in ("live", "smoothed", "gps_only")]
+    lines.append(f"horizon: median {_fmt(hz['misclassified_pct_median'])} % misclassified pixels "
+                 f"(p95 {_fmt(hz['misclassified_pct_p95'])} %, {hz['frames']} frames)")
+    if mp.get("written"):
+        lines.append(f"map vs truth [m]  {'RMS':>6} {'+-2std':>6} | {'relief':>6} {'+-2std':>6} {'std':>6} "
+                     f"| {'cells':>6}   (datum std {mp['datum_sigma_m']:.1f} m, offset {_fmt(mp['corridor']['bias_m'])} m)")
+        for key, label in (("corridor", f"within {mp['corridor_m']:g} m"), ("whole_map", "whole map")):
+            e = mp[key]
+            lines.append(f"  {label:<15} {_fmt(e['rms_m']):>6} {_fmt(e['coverage_2std'], '.0%'):>6} | "
+                         f"{_fmt(e['relief_rms_m']):>6} {_fmt(e['relief_coverage_2std'], '.0%'):>6} "
+                         f"{_fmt(e['relief_std_median_m']):>6} | {e['cells']:>6}")
+    else:
+        lines.append("map: not written (" + str(report["summary"].get("skipped", {}).get("map", "?")) + ")")
+    t = report["summary"].get("timings_s", {})
+    lines.append("stack timings [s]: " + ", ".join(f"{k.removesuffix('_s')} {v:.1f}" for k, v in t.items()))
+    return "\n".join(lines)
