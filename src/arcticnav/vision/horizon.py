@@ -31,9 +31,7 @@ line is moved below a thin extremal line at the boundary (:func:`_line_skip`). I
 refinement also snaps each column to the nearest one-row step, and region stages then move runs of
 columns where the line is off the drivable surface's far edge: up to the lower end of uniform fog
 (:func:`fog_skip`), down past a mountain's snowy foot (:func:`foot_skip`), and to the top row where
-the traced line leaves the image (rising terrain); before the refinement, a line at the flat-ground
-horizon with smooth snow above it up to a long boundary moves up to that boundary, the far edge of a
-rising wall (:func:`_wall_climb`). In sky mode eqs 12-15
+the traced line leaves the image (rising terrain). In sky mode eqs 12-15
 take colour and the shape of the sky into account (:func:`_sky_weights`): a blue-red chroma channel
 in the band statistics, one-sided "sky-like" tests, and the checks that the region above a candidate
 is sky and that the candidate is the lowest boundary of the sky (a cloud edge has sky below it).
@@ -122,10 +120,6 @@ class HorizonResult:
     candidates : the weighed candidates, for figures.
     mode : ``"ground"`` or ``"sky"``.
     reason : empty, or why the result is degraded.
-    extras : diagnostics; ground mode with a pose, when the wall climb was tried: ``"wall"``, a dict with
-        ``n_up``, ``n_smooth``, ``support``, ``strip`` and ``blue`` as far as it got (:func:`_wall_climb`)
-        and ``taken`` (then ``candidates.path`` is the trace of the wall's far edge; ``rows`` the higher
-        of it and the first trace).
     """
 
     rows: NDArray[np.float64]
@@ -1289,109 +1283,6 @@ def _ramp_shift(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np
 
 
 # --------------------------------------------------------------------------------------------------
-# rising ground above a crease (ground mode, docs/roi.md "Cirque walls")
-
-
-def _strip_gradient(mag: NDArray[np.int32], step: int, xi: NDArray[np.int64], top: NDArray[np.float64],
-                    bottom: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Sum and count of the gradient magnitude in vertical strips, per row of the inputs.
-
-    ``mag`` is the first edge pass's ``|dx| + |dy|`` sampled every ``step`` work pixels; ``xi`` (work
-    columns), ``top`` and ``bottom`` (work rows, inclusive) are arrays of one shape ``(S, n)``: strip
-    ``(s, j)`` holds the samples of column ``xi[s, j]`` between ``top[s, j]`` and ``bottom[s, j]``.
-    Returns (S,) sums and (S,) counts of the samples (column cumulative sums: O(size of ``mag``)).
-    """
-    hs, ws = mag.shape
-    cum = np.zeros((hs + 1, ws), np.int64)
-    np.cumsum(mag, axis=0, out=cum[1:])
-    cs = np.minimum(xi // step, ws - 1)
-    a = _clip(np.ceil(top / step), 0, hs).astype(np.int64)  # first sample row of the strip
-    b = np.maximum(a, _clip(np.floor(bottom / step) + 1, 0, hs).astype(np.int64))  # one past its last
-    return (cum[b, cs] - cum[a, cs]).sum(axis=1).astype(np.float64), (b - a).sum(axis=1)
-
-
-def _wall_climb(segments: NDArray[np.float64], total: NDArray[np.float64], rows_work: NDArray[np.float64],
-                mag: NDArray[np.int32], step: int, *, rise_px: float, smooth_max: float, min_support: float,
-                **trace_kw) -> tuple[NDArray[np.float64] | None, list, dict, tuple]:
-    """The far edge of rising ground above a crease: a second horizon traced on the candidates well above
-    the first one, taken where smooth, uniform terrain fills the strip between them.
-
-    When the first horizon lies at the flat-ground horizon (the caller checks that), it may be the base
-    of a cirque wall: a shading crease where the floor meets rising snow, which the same drivable surface
-    continues above to its far edge (where it meets the mountains beyond). A person looks at what lies
-    above the crease: a smooth snow surface, without the rock, snow patches and ridges of a distant
-    mountain face, up to a long boundary. Here: the candidates whose ends and middle lie at least
-    ``rise_px`` above ``rows_work`` and whose strip down to it has a mean first-pass gradient magnitude
-    of at most ``smooth_max`` (:func:`_strip_gradient`) are traced from the strongest of them
-    (:func:`_trace`, same weights); the trace is taken when at least ``min_support`` of the width lies on
-    candidates (a long boundary, not a stray piece), and the horizon becomes the higher of the two.
-
-    Returns new work rows (first row below the boundary) or None, the new trace's pieces, a dict of
-    diagnostics (``n_up``, ``n_smooth``, ``support``, ``strip``: the strip's mean gradient) and the strip
-    ``(columns, top rows, bottom rows)`` in work pixels (empty when None).
-    """
-    w = len(rows_work)
-    x1, y1, x2, y2 = segments.T
-    xm = 0.5 * (x1 + x2)
-    def rise(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:  # rows above the line
-        return rows_work[_clip(np.round(x).astype(np.int64), 0, w - 1)] - (y + 1.0)
-
-    up = (rise(x1, y1) >= rise_px) & (rise(x2, y2) >= rise_px) & (rise(xm, 0.5 * (y1 + y2)) >= rise_px)
-    info: dict = {"n_up": int(up.sum())}
-    if not up.any():
-        return None, [], info, ()
-    idx = np.flatnonzero(up)
-    t = np.linspace(0.0, 1.0, _SAMPLES_PER_SEGMENT)
-    xs = x1[idx, None] + (x2 - x1)[idx, None] * t
-    ys = y1[idx, None] + (y2 - y1)[idx, None] * t
-    xi = _clip(np.round(xs).astype(np.int64), 0, w - 1)
-    grad, count = _strip_gradient(mag, step, xi, ys + 2.0, rows_work[xi] - 2.0)  # edges left out
-    smooth = (grad <= smooth_max * np.maximum(count, 1)) & (count > 0)
-    info["n_smooth"] = int(smooth.sum())
-    if not smooth.any():
-        return None, [], info, ()
-    idx = idx[smooth]
-    cand, weights = segments[idx], total[idx]
-    pieces = _trace(cand, weights, int(np.argmax(weights)), w, **trace_kw)
-    support = sum(p[2] - p[0] for p in pieces if not p[4]) / max(w - 1, 1)
-    info["support"] = float(support)
-    if support < min_support:
-        return None, [], info, ()
-    upper = _rows_from_pieces(pieces, w) + 1.0
-    # the whole strip between the two lines, where they are apart, must be smooth too
-    cols = np.arange(0, w, step)[None, :]
-    apart = (rows_work[cols] - upper[cols]) >= rise_px
-    g_sum, g_count = _strip_gradient(mag, step, cols, np.where(apart, upper[cols] + 1.0, 0.0),
-                                     np.where(apart, rows_work[cols] - 2.0, -1.0))
-    info["strip"] = float(g_sum[0] / max(int(g_count[0]), 1))
-    if g_count[0] == 0 or g_sum[0] > smooth_max * g_count[0]:
-        return None, [], info, ()
-    sc = cols[0][apart[0]]
-    return np.minimum(rows_work, upper), pieces, info, (sc, upper[sc] + 1.0, rows_work[sc] - 2.0)
-
-
-def _strip_blue(image: NDArray[np.uint8], cols: NDArray[np.int64], top: NDArray[np.float64],
-                bottom: NDArray[np.float64], sx: float, sy: float) -> float:
-    """Mean blue-red chroma ``(B - R) / 2`` of an RGB image in vertical strips given in work pixels
-    (columns ``cols``, rows ``top`` .. ``bottom`` inclusive; scale ``sx``, ``sy`` work / full): snow and
-    cloud are neutral (near 0), clear sky is blue (docs/roi.md "Cirque walls")."""
-    h, w = image.shape[:2]
-    cx = _clip(np.round((cols + 0.5) / sx - 0.5), 0, w - 1).astype(np.int64)
-    a = _clip(np.ceil((top + 0.5) / sy - 0.5), 0, h).astype(np.int64)
-    b = np.maximum(a, _clip(np.floor((bottom + 0.5) / sy - 0.5) + 1, 0, h).astype(np.int64))
-    n = int((b - a).sum())
-    if n == 0:
-        return 0.0
-    r0, r1 = int(a.min()), int(b.max())  # only the rows the strips span
-    band = image[r0:r1].take(cx, axis=1)  # (rows, columns, 3)
-    diff = band[..., 2].astype(np.int32) - band[..., 0]
-    cum = np.zeros((r1 - r0 + 1, len(cx)), np.int64)
-    np.cumsum(diff, axis=0, out=cum[1:])
-    j = np.arange(len(cx))
-    return 0.5 * float((cum[b - r0, j] - cum[a - r0, j]).sum()) / n
-
-
-# --------------------------------------------------------------------------------------------------
 # public entry point
 
 
@@ -1428,11 +1319,6 @@ def extract_horizon(
     foot_depth_px: int = 30,
     foot_run_frac: float = 0.04,
     skip_gap_px: int = 2,
-    wall_climb: bool = True,
-    wall_rise_frac: float = 0.03,
-    wall_smooth_max: float = 8.0,
-    wall_support: float = 0.45,
-    wall_blue: float = 10.0,
     sky_cues: bool = True,
     sky_chroma_gain: float = 2.0,
     sky_margins: tuple[float, float] = (4.0, 4.0),
@@ -1505,16 +1391,6 @@ def extract_horizon(
     skip_gap_px : ground mode: runs of the fog and foot skips bridge up to this many stray columns
         (sensor noise knocks single columns out of their per-column tests; docs/roi.md "Third round:
         robustness to camera effects"); 0: the third round's unbridged runs.
-    wall_climb, wall_rise_frac, wall_smooth_max, wall_support, wall_blue : ground mode with a pose
-        (docs/roi.md "Cirque walls", :func:`_wall_climb`): when the seed lies in the prediction's core
-        (``W_dist >= long_gate``), the traced line may be the crease at the base of rising ground (a
-        cirque wall); a second trace over the candidates at least ``wall_rise_frac`` x H above it whose
-        strip down to the line is smooth (mean ``|dx| + |dy|`` of the first pass's Sobel at most
-        ``wall_smooth_max``, about 1 grey level per work pixel: snow, no rock or snow patches of a
-        mountain face) is taken where it lies on candidates over at least ``wall_support`` of the width
-        and the whole strip between the two lines is smooth too and, in an RGB image, not blue (mean
-        ``(B - R) / 2`` at most ``wall_blue`` levels: a smooth band of clear sky is no snow wall).
-        ``wall_climb=False`` turns it off.
     sky_cues : sky mode only (docs/roi.md "Web skyline", :func:`_sky_weights`): colour in eqs 12-13,
         one-sided sky-like tests in eqs 14-15, and the checks that the region above the line is sky
         and that the line is the lowest boundary of the sky. False: the plain eqs 12-15 of ground mode.
@@ -1600,18 +1476,17 @@ def extract_horizon(
     # Step 2: candidate segments (2b: with a pose in ground mode, plus long faint edges near the
     # predicted horizon, kept only if the first pass's best candidate agrees with the prediction).
     long_pass = long_edge_percentile is not None and have_prediction and not sky
-    climb = wall_climb and have_prediction and not sky
     gradients: list = []
     if min(h, w) >= 8:
         segments = _candidate_segments(
             gray, min_length_px=max(3.0, min_length_frac * w), rdp_epsilon_px=rdp_epsilon_px,
             max_slope=max_slope, canny_percentile=canny_percentile, blur_sigma_px=blur_sigma_px,
-            gradients_out=gradients if (long_pass or climb) else None,
+            gradients_out=gradients if long_pass else None,
         )
     else:
         segments = np.zeros((0, 4))
     n_first = len(segments)
-    if gradients and long_pass:
+    if gradients:
         extra = _long_faint_segments(
             gradients[0], pred, band_px=3.0 * max(sigma_dist_frac * h, 1.0), percentile=long_edge_percentile,
             min_length_px=max(3.0, long_min_length_frac * w), rdp_epsilon_px=rdp_epsilon_px,
@@ -1643,7 +1518,6 @@ def extract_horizon(
         weights = {k: v[:n_first] for k, v in weights.items()}
         total = weights["total"]
     seed = int(np.argmax(total)) if len(total) else -1
-    extras: dict = {}
     reason = ""
     if seed < 0:
         reason = "no candidate segments"
@@ -1654,20 +1528,6 @@ def extract_horizon(
         pieces = _trace(segments, total, seed, w, deviation_cost=deviation_cost,
                         window_px=window_frac * w, max_slope=max_slope)
         rows_work = _rows_from_pieces(pieces, w) + 1.0  # Canny marks the last pixel above a step edge
-        if climb and gradients and weights["dist"][seed] >= long_gate:
-            # The horizon lies at the flat-ground horizon: it may be the crease at the base of rising
-            # ground (a cirque wall) whose far edge lies above (docs/roi.md "Cirque walls").
-            climbed, wall_pieces, extras["wall"], strip = _wall_climb(
-                segments, total, rows_work, gradients[0][2], 3, rise_px=wall_rise_frac * h,
-                smooth_max=wall_smooth_max, min_support=wall_support, deviation_cost=deviation_cost,
-                window_px=window_frac * w, max_slope=max_slope)
-            if climbed is not None and image.ndim == 3:  # a smooth band of clear sky is no snow wall
-                extras["wall"]["blue"] = _strip_blue(image, *strip, sx, sy)
-                if extras["wall"]["blue"] > wall_blue:
-                    climbed = None
-            extras["wall"]["taken"] = climbed is not None
-            if climbed is not None:
-                rows_work, pieces = climbed, wall_pieces  # candidates.path: the wall's far edge
         if sky:
             rows_work = h - rows_work
         rows = np.interp(np.arange(w_full), cols_work, rows_work) / sy
@@ -1716,5 +1576,4 @@ def extract_horizon(
         path_inferred=np.array([p[4] for p in pieces], dtype=bool),
         predicted_rows=predicted_full,
     )
-    return HorizonResult(rows=rows, mask=mask, degraded=degraded, candidates=candidates, mode=mode, reason=reason,
-                         extras=extras)
+    return HorizonResult(rows=rows, mask=mask, degraded=degraded, candidates=candidates, mode=mode, reason=reason)
