@@ -217,6 +217,36 @@ def test_pure_pieces():
     assert cam.position_m == pytest.approx([1.0, 2.3, 3.2])
     mask = horizon_masks_from_rows(np.array([0.0, 2.0, np.nan]), 3)
     assert mask.tolist() == [[True, False, False], [True, False, False], [True, True, False]]
+    # the placement term: on a plane the windowed form is the linearised one; on a bump it is larger at the top
+    from arcticnav.pipeline import filter_attitude_sigma, placement_variance_m2
+    from arcticnav.types import Trajectory
+
+    x = np.arange(200) * 2.0
+    plane = np.tile(0.1 * x, (50, 1))
+    lin = placement_variance_m2(plane, 5.0, 2.0)
+    win = placement_variance_m2(plane, 5.0, 2.0, mode="window")
+    assert lin[25, 100] == pytest.approx(0.25) and win[25, 100] == pytest.approx(0.25, rel=0.01)
+    assert not placement_variance_m2(plane, 0.0, 2.0, mode="window").any()
+    xx, yy = np.meshgrid(x - 200.0, x[:100] - 100.0)
+    bump = 5.0 * np.exp(-(xx**2 + yy**2) / (2 * 15.0**2))
+    assert placement_variance_m2(bump, 8.0, 2.0)[50, 100] == pytest.approx(0.0, abs=1e-6)  # flat top
+    assert placement_variance_m2(bump, 8.0, 2.0, mode="window")[50, 100] > 0.5
+    with pytest.raises(ValueError, match="placement mode"):
+        placement_variance_m2(bump, 8.0, 2.0, mode="cubic")
+    att = np.zeros((3, 3, 3))
+    att[:, 0, 0], att[:, 1, 1] = np.radians(1.0) ** 2, np.radians(2.0) ** 2
+    traj = Trajectory(np.arange(3.0), np.zeros((3, 3)), np.tile([1.0, 0, 0, 0], (3, 1)), attitude_cov_rad2=att)
+    assert np.degrees(filter_attitude_sigma(traj)) == pytest.approx(np.sqrt(2.5))
+    # landmarks move by the smoothed - live difference at their creation time (ids issued in order)
+    from arcticnav.pipeline import landmark_shifts_by_time
+
+    t = np.linspace(0.0, 100.0, 101)
+    live = Trajectory(t, np.zeros((101, 3)), np.tile([1.0, 0, 0, 0], (101, 1)))
+    drift = np.column_stack([0.1 * t, np.full(101, -2.0), 0.05 * t])  # a drifting difference
+    smooth = Trajectory(t, drift, np.tile([1.0, 0, 0, 0], (101, 1)))
+    shifts = landmark_shifts_by_time(np.array([0, 500, 999]), 1000, live, smooth)
+    assert shifts == pytest.approx(np.array([[0.0, -2.0, 0.0], [5.0, -2.0, 2.5], [9.99, -2.0, 4.995]]))
+    assert landmark_shifts_by_time(np.array([], dtype=np.int64), 0, live, smooth).shape == (0, 3)
 
 
 def test_fallback_and_skip_when_landmarks_are_too_few(traverse, tmp_path):
@@ -231,6 +261,60 @@ def test_fallback_and_skip_when_landmarks_are_too_few(traverse, tmp_path):
     s = run_stack(traverse, tmp_path / "skip", config=StackConfig(**quick, elevation_fallback="skip"))
     assert not s["map"]["written"] and "landmarks pass the selection" in s["skipped"]["map"]
     assert not (tmp_path / "skip" / "map.tif").exists() and (tmp_path / "skip" / "trajectory.tum").exists()
+
+
+def test_until_s_truncates_the_log(stack, traverse, tmp_path):
+    """``until_s`` = half the log: fewer frames, a shorter path, a smaller map, and the summary says so."""
+    from arcticnav.eval.stack import score_map
+    from arcticnav.io.trajectory import read_tum
+    from arcticnav.pipeline import run_stack
+
+    full_out, full = stack
+    t_end = full["localization"]["t_end_s"]
+    half = 0.5 * t_end
+    with pytest.MonkeyPatch.context() as mp:
+        _no_truth(mp)
+        s = run_stack(traverse, tmp_path / "half", config=StackConfig(**FAST, until_s=half, frame_stride=2,
+                                                                 contact_sheet_frames=0))
+    loc, loc_full = s["localization"], full["localization"]
+    assert loc["until_s"] == half and loc["t_end_s"] <= half and loc_full["until_s"] is None
+    assert 0.4 * loc_full["frames"] <= loc["frames"] <= 0.6 * loc_full["frames"]
+    assert loc["gps_fixes"] < loc_full["gps_fixes"]
+    assert str(loc["frames"]) in s["skipped"]["after_until_s"] and "until_s" in s["skipped"]["after_until_s"]
+    assert read_tum(tmp_path / "half" / "trajectory_smoothed.tum").t_s.max() <= half
+    assert 0.3 < loc["path_length_m"] / loc_full["path_length_m"] < 0.7
+    assert 0.3 < s["roi"]["odometry_distance_m"] / full["roi"]["odometry_distance_m"] < 0.7
+    assert s["roi"]["frames"] == int(np.ceil(loc["frames"] / 2)) and s["map"]["written"]
+
+    def area(b):
+        return (b[1] - b[0]) * (b[3] - b[2])
+
+    assert area(s["map"]["bounds"]) < area(full["map"]["bounds"])
+    assert s["map"]["slope_samples"] < full["map"]["slope_samples"]
+    # the map is scored against the true path driven up to the run's last frame
+    half_scores, full_scores = score_map(traverse, tmp_path / "half"), score_map(traverse, full_out)
+    assert 0.3 < half_scores["path_length_m"] / full_scores["path_length_m"] < 0.7
+    assert half_scores["corridor"]["cells"] < full_scores["corridor"]["cells"]
+    assert half_scores["corridor"]["relief_rms_m"] < 2.0
+
+
+def test_map_without_slopes_and_bad_until_values(traverse, tmp_path):
+    from arcticnav.cli import app
+    from arcticnav.pipeline import TruncatedTraverse, run_stack
+
+    quick = {**FAST, "frame_stride": 5, "contact_sheet_frames": 0, "until_s": 4.0}
+    s = run_stack(traverse, tmp_path / "noslopes", config=StackConfig(**quick, use_slopes=False))
+    assert s["map"]["written"] and s["map"]["slope_nodes"] == 0 and s["map"]["attitude_sigma"] is None
+    assert "use_slopes" in s["skipped"]["slopes"] and not (tmp_path / "noslopes" / "slopes.csv").exists()
+    for bad in (0.0, -3.0, float("nan")):
+        with pytest.raises(ValueError, match="until_s"):
+            StackConfig(until_s=bad)
+    with pytest.raises(ValueError, match="until_s must be a positive"):
+        TruncatedTraverse(object(), float("inf"))
+    (tmp_path / "bad.yaml").write_text("until_s: -5\n")
+    result = RUNNER.invoke(app, ["run", str(traverse), "--out", str(tmp_path / "o"), "--config",
+                                 str(tmp_path / "bad.yaml")])
+    assert result.exit_code == 1 and "until_s" in result.stderr
 
 
 def _tiny_traverse(out: Path, *, gps: bool, images: bool) -> Path:

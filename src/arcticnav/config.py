@@ -553,3 +553,27 @@ class StackConfig(_Model):
         "(height) and placement std are the fixes' std / sqrt(max(1, duration / this)), added to band 2",
     )
     contact_sheet_frames: int = Field(8, ge=0, description="ROI overlays on the contact sheet (0: none)")
+    until_s: float | None = Field(
+        None, gt=0, description="use only the log's first this many seconds (frames stamped <= until_s, and "
+        "the GPS, odometry and IMU they carry): the map as early in the traverse as this [s]; None: the whole log",
+    )
+    use_slopes: bool = Field(
+        True, description="map from the slope samples too (False: the landmark elevations alone, no attitude model)"
+    )
+    placement_term: Literal["gradient", "window"] = Field(
+        "window", description="band 2's horizontal placement term: 'gradient' sigma_h^2 |grad mean|^2; "
+        "'window' the mean's variance under the Gaussian shift itself (no linearisation)",
+    )
+    landmark_alignment: Literal["mean", "by_time"] = Field(
+        "by_time", description="with pose_source 'smoothed', how the landmarks (estimated in the live filter's "
+        "frame) move to the smoothed one: 'mean' one horizontal shift; 'by_time' the smoothed - live pose "
+        "difference (x, y, z) at each landmark's creation time (from its id: ids are issued in order)",
+    )
+    placement_sigma: Literal["averaged", "per_fix"] = Field(
+        "per_fix", description="sigma_h of the placement term: 'averaged' the fixes' horizontal std / "
+        "sqrt(max(1, duration / gps_height_correlation_s)) (as the datum); 'per_fix' the fixes' own",
+    )
+    attitude_sigma_source: Literal["config", "filter"] = Field(
+        "config", description="the attitude model's sigma: 'config' uses mapping.attitude_sigma; 'filter' the "
+        "particle cloud's own roll/pitch std (RMS over the frames, floored at mapping.attitude_sigma)",
+    )

@@ -43,8 +43,8 @@ from arcticnav.types import Frame, Pose, Trajectory
 FloatArray = NDArray[np.float64]
 ProgressFn = Callable[[str, float], None]
 
-__all__ = ["STAGES", "FrameObservations", "StackError", "camera_pose", "frame_alignment", "frame_observations",
-           "map_bounds",
+__all__ = ["STAGES", "FrameObservations", "StackError", "TruncatedTraverse", "camera_pose", "filter_attitude_sigma",
+           "frame_alignment", "frame_observations", "landmark_shifts_by_time", "map_bounds", "placement_variance_m2",
            "run_stack"]
 
 #: The stages reported to ``on_progress(stage, fraction)``, in order.
@@ -150,11 +150,94 @@ def frame_alignment(source: Trajectory, target: Trajectory) -> FloatArray:
     return np.mean(target.position_m[i_t, :2] - source.position_m[i_s, :2], axis=0)
 
 
-def _moved_landmarks(lm: Any, shift_xy_m: FloatArray) -> Any:
+def filter_attitude_sigma(traj: Trajectory) -> float | None:
+    """Per-axis roll/pitch std [rad] the particle filter claims: sqrt(mean over frames of (var_x + var_y) / 2).
+
+    ``attitude_cov_rad2`` (N, 3, 3) is the cloud's spread as small rotations about the world axes; its
+    horizontal (x, y) diagonal is the roll/pitch uncertainty the slopes inherit. None without covariances.
+    """
+    cov = traj.attitude_cov_rad2
+    if cov is None or len(cov) == 0:
+        return None
+    c = np.asarray(cov, np.float64)
+    v = 0.5 * (c[:, 0, 0] + c[:, 1, 1])
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v))) if v.size else None
+
+
+class TruncatedTraverse:
+    """The first ``until_s`` seconds of a traverse: its frames stamped <= ``until_s``, and nothing after.
+
+    Each frame carries the GPS, odometry and IMU messages up to its own stamp, so stopping the frame
+    stream stops every sensor there (``gps_fixes()`` is cut the same way). ``len()`` is exact once the
+    frames were iterated; before that it is the bag's count scaled by ``until_s / duration`` (progress only).
+    Everything else (``camera``, ``origin``, ``path``, ...) is the wrapped traverse's.
+    """
+
+    def __init__(self, traverse: Any, until_s: float) -> None:
+        if not (math.isfinite(until_s) and until_s > 0):
+            raise ValueError(f"until_s must be a positive number of seconds, got {until_s!r}")
+        self._traverse = traverse
+        self.until_s = float(until_s)
+        self._count: int | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("__") or name == "_traverse":  # not set yet (copy, pickle): no recursion
+            raise AttributeError(name)
+        return getattr(self._traverse, name)
+
+    def __len__(self) -> int:
+        if self._count is not None:
+            return self._count
+        n = len(self._traverse)
+        odom = self._traverse.odometry()
+        duration = float(odom[-1].t_s) if odom else 0.0
+        return n if duration <= self.until_s or duration <= 0 else max(1, math.ceil(n * self.until_s / duration))
+
+    def __iter__(self) -> Any:
+        count = 0
+        for frame in self._traverse:
+            if frame.t_s > self.until_s + 1e-9:
+                break
+            count += 1
+            yield frame
+        self._count = count
+
+    def gps_fixes(self) -> list[Any]:
+        """The ``/gps/fix`` messages stamped <= ``until_s``."""
+        return [f for f in self._traverse.gps_fixes() if f.t_s <= self.until_s + 1e-9]
+
+
+def landmark_shifts_by_time(ids: NDArray[np.int64], ids_issued: int, source: Trajectory,
+                            target: Trajectory) -> FloatArray:
+    """(M, 3) shift [m] of each landmark from ``source``'s frame to ``target``'s, at about its creation time.
+
+    The filter issues landmark ids in order (0, 1, ... ``ids_issued - 1``), so a landmark's creation time is
+    taken as ``t0 + id / ids_issued * (t_end - t0)`` over the common frames (a steady creation rate), and
+    its shift is ``target - source`` position there (x, y and z), interpolated in time. Unlike the mean
+    shift of :func:`frame_alignment`, this follows a difference that drifts along a long traverse (800 s:
+    the live filter's height error wanders over 7 m while the smoothed one stays within 0.3 m of constant).
+    """
+    _common, i_s, i_t = np.intersect1d(np.round(source.t_s, 6), np.round(target.t_s, 6), return_indices=True)
+    ids = np.asarray(ids, np.float64)
+    if i_s.size == 0 or ids.size == 0:
+        return np.zeros((ids.size, 3))
+    t = source.t_s[i_s]
+    diff = target.position_m[i_t] - source.position_m[i_s]
+    t_created = t[0] + np.clip(ids / max(int(ids_issued), 1), 0.0, 1.0) * (t[-1] - t[0])
+    return np.column_stack([np.interp(t_created, t, diff[:, k]) for k in range(3)])
+
+
+def _moved_landmarks(lm: Any, shift_m: FloatArray) -> Any:
+    """Landmarks moved by one (2,) horizontal shift or per-landmark (M, 3) shifts."""
     from arcticnav.types import LandmarkMap
 
     shifted = lm.position_m.copy()
-    shifted[:, :2] += shift_xy_m
+    shift = np.asarray(shift_m, np.float64)
+    if shift.ndim == 1:
+        shifted[:, :2] += shift
+    else:
+        shifted += shift
     return LandmarkMap(lm.ids.copy(), shifted, lm.covariance_m2.copy(), lm.initial_range_m.copy())
 
 
@@ -198,11 +281,16 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
 
     cfg = config or StackConfig()
     report: ProgressFn = on_progress or (lambda _stage, _fraction: None)
-    traverse = open_traverse(traverse_dir)
+    traverse: Any = open_traverse(traverse_dir)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     if len(traverse) == 0:
         raise StackError(f"{traverse.bag_path}: no camera frames on /camera/image/compressed")
+    if cfg.until_s is not None:  # the map as early in the traverse as until_s: every sensor stops there
+        traverse = TruncatedTraverse(traverse, cfg.until_s)
+        first = next(iter(traverse._traverse.odometry()), None)
+        if first is not None and cfg.until_s < first.t_s:
+            raise StackError(f"until_s = {cfg.until_s:g} s is before the log's first odometry ({first.t_s:.2f} s)")
+    out.mkdir(parents=True, exist_ok=True)
     if not any(f.valid for f in traverse.gps_fixes()):
         raise StackError(f"{traverse.bag_path}: no valid GPS fix on /gps/fix (the stack needs GPS to place the rover)")
     # the traverse's rated GPS sigma unless the configuration names one
@@ -223,8 +311,13 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
 
     # 1. localization (thesis ch. 4): particle filter, then the GPS smoother of its odometric estimate
     t0 = time.perf_counter()
-    loc = localize_frames(traverse, loc_cfg, rng=np.random.default_rng(cfg.seed), n_frames=len(traverse),
-                          on_progress=lambda f: report("localize", f))
+    try:
+        loc = localize_frames(traverse, loc_cfg, rng=np.random.default_rng(cfg.seed), n_frames=len(traverse),
+                              on_progress=lambda f: report("localize", f))
+    except ValueError as exc:
+        if cfg.until_s is None:
+            raise
+        raise StackError(f"{traverse.bag_path}: until_s = {cfg.until_s:g} s: {exc}") from exc
     live, smoothed = loc.slam.trajectory, loc.fusion.smoothed
     write_tum(out / "trajectory.tum", live)
     write_tum(out / "trajectory_smoothed.tum", smoothed)
@@ -237,7 +330,13 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
         "gps_fixes": len(loc.gps_xy_m), "particles": loc_cfg.particles,
         "gps_sigma_rated_m": loc_cfg.gps_sigma_rated_m, "pose_source": cfg.pose_source,
         "odometry_scale_error_frac": loc.fusion.scale_error,
+        "t_end_s": float(live.t_s[-1]), "until_s": cfg.until_s,
+        "path_length_m": float(np.sum(np.hypot(*np.diff(poses.position_m[:, :2], axis=0).T))),
+        "filter_attitude_sigma_deg": _degrees(filter_attitude_sigma(live)),
     }
+    if cfg.until_s is not None:
+        skipped["after_until_s"] = (f"the log after until_s = {cfg.until_s:g} s: {len(live)} of "
+                                    f"{len(traverse._traverse)} camera frames used")
     checkpoint()
 
     # 2. per frame: region of interest (3.1), dense slopes inside it (3.2), world slope samples (eqs 64-73)
@@ -256,7 +355,7 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
     if vision["no_pose"]:
         skipped["frames_without_pose"] = f"{vision['no_pose']} frames had no pose in the trajectory"
     summary["roi"] = {
-        "frames": len(vision["t_s"]), "frame_stride": cfg.frame_stride,
+        "frames": len(vision["t_s"]), "frame_stride": cfg.frame_stride, "odometry_distance_m": vision["distance_m"],
         "degraded_frames": int(np.sum(vision["degraded"])),
         "roi_fraction_median": _median(vision["roi_fraction"]),
         "slope_fraction_of_roi_median": _median(vision["slope_fraction"]),
@@ -290,6 +389,10 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
     summary.update({"complete": True, "outputs": [o for o in outputs if o]})
     checkpoint()
     return _jsonable(summary)
+
+
+def _degrees(rad: float | None) -> float | None:
+    return None if rad is None else math.degrees(rad)
 
 
 def _median(values: list[float]) -> float | None:
@@ -340,6 +443,7 @@ def _vision_pass(traverse: Any, poses: Trajectory, cfg: StackConfig, report: Pro
         if keep:
             res["sheet"].append((frame.t_s, frame.image, obs.rows, obs.mask))
     w = traverse.camera.width_px
+    res["distance_m"] = total
     res["rows"] = np.array(res["rows"], np.float64).reshape(-1, w)
     for key in ("t_s", "index", "degraded"):
         res[key] = np.asarray(res[key])
@@ -359,15 +463,29 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
     from arcticnav.mapping.observations import LandmarkSelection, grid_slopes, select_landmarks
 
     mcfg = cfg.mapping
+    if cfg.attitude_sigma_source == "filter" and mcfg.attitude_sigma is not None:
+        # the particle cloud's own roll/pitch std, never below the configured floor
+        own = filter_attitude_sigma(loc.slam.trajectory)
+        if own is not None:
+            mcfg = mcfg.model_copy(update={"attitude_sigma": max(own, mcfg.attitude_sigma)})
     bounds = map_bounds(poses.position_m[:, :2], margin_m=cfg.map_margin_m, resolution_m=mcfg.resolution_m)
     info: dict[str, Any] = {"bounds": list(bounds), "resolution_m": mcfg.resolution_m, "written": False,
-                            "attitude_sigma": mcfg.attitude_sigma, "attitude_corr_m": mcfg.attitude_corr_m}
+                            "attitude_sigma": mcfg.attitude_sigma, "attitude_corr_m": mcfg.attitude_corr_m,
+                            "attitude_sigma_source": cfg.attitude_sigma_source, "use_slopes": cfg.use_slopes,
+                            "optimize": mcfg.optimize}
     # elevations: SLAM landmarks with a compact ellipsoid, initialised far enough (thesis 5.3), in the map
     lm = loc.slam.landmarks
     if cfg.pose_source == "smoothed" and len(lm):  # into the frame the slopes were placed in
         shift = frame_alignment(loc.slam.trajectory, poses)
-        lm = _moved_landmarks(lm, shift)
         info["landmark_shift_xy_m"] = [float(v) for v in shift]
+        info["landmark_alignment"] = cfg.landmark_alignment
+        if cfg.landmark_alignment == "by_time":
+            issued = int(loc.slam.diagnostics.get("landmarks_created", int(np.max(lm.ids)) + 1))
+            shifts = landmark_shifts_by_time(lm.ids, issued, loc.slam.trajectory, poses)
+            info["landmark_shift_m_rms"] = [float(v) for v in np.sqrt(np.mean(shifts**2, axis=0))]
+            lm = _moved_landmarks(lm, shifts)
+        else:
+            lm = _moved_landmarks(lm, shift)
     selection = LandmarkSelection(mcfg.landmark_max_sigma_m, mcfg.landmark_min_init_range_m)
     elevations: ElevationObs | None = None
     info["landmarks_total"] = len(lm)
@@ -387,6 +505,9 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
     xy, g, v, s = vision["xy"], vision["dzdxy"], vision["var"], vision["path_m"]
     info["slope_samples"] = len(xy)
     info["slope_nodes"] = 0
+    if not cfg.use_slopes:
+        skipped["slopes"] = "use_slopes = false: the map from the elevations alone"
+        xy = xy[:0]
     if len(xy):
         in_map = _inside(xy, bounds)
         xy, g, v, s = xy[in_map], g[in_map], v[in_map], s[in_map]
@@ -400,7 +521,7 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
             info["slope_nodes"] = len(nodes.xy)
         else:
             skipped["slopes"] = f"only {len(nodes.xy)} slope grid nodes (< min_slope_nodes = {cfg.min_slope_nodes})"
-    else:
+    elif cfg.use_slopes:
         skipped["slopes"] = "no slope sample inside the map (no textured ground in the regions of interest)"
     if elevations is None:
         why = (f"{info['landmarks_selected']} of {len(lm)} landmarks pass the selection (1-sigma <= "
@@ -417,13 +538,15 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
     info["elevations"] = len(elevations.z)
     map_cfg = mcfg if slopes is not None or mcfg.attitude_sigma is None else mcfg.model_copy(
         update={"attitude_sigma": None})  # the attitude model needs slopes
+    info["attitude_sigma"] = map_cfg.attitude_sigma  # the one the map used
     grid, build_info = build_map(elevations, slopes, bounds, config=map_cfg)
     mean, std_gp = np.asarray(grid.mean), np.asarray(grid.std)
+    info["hyperparameters"] = {k: build_info.get(k) for k in ("kernel", "elevation_noise_scale", "slope_noise_scale")}
     # the map is placed by the GPS: its datum (height) error is shared by every cell, and its horizontal
     # placement error moves the relief under the cells by about |grad mean| * sigma_h
     datum, sigma_h = _georeference_sigma_m(loc.fixes, cfg)
-    dzdy, dzdx = np.gradient(mean, mcfg.resolution_m)
-    std = np.sqrt(std_gp**2 + datum**2 + sigma_h**2 * (dzdx**2 + dzdy**2))
+    std = np.sqrt(std_gp**2 + datum**2 + placement_variance_m2(mean, sigma_h, mcfg.resolution_m,
+                                                               mode=cfg.placement_term))
     write_map_tif(out / "map.tif", mean, std, bounds=bounds, resolution_m=mcfg.resolution_m, origin=origin)
     write_columns(out / "elevations.csv", {"x_m": elevations.xy[:, 0], "y_m": elevations.xy[:, 1],
                                            "z_m": elevations.z, "var_m2": np.broadcast_to(elevations.var,
@@ -443,12 +566,38 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
     return info
 
 
+def placement_variance_m2(mean_m: FloatArray, sigma_h_m: float, resolution_m: float, *,
+                          mode: str = "gradient") -> FloatArray:
+    """Variance [m^2] a horizontal placement error N(0, sigma_h^2 I) adds to each cell of a map ``mean_m``.
+
+    ``"gradient"``: the linearisation ``sigma_h^2 |grad mean|^2``. ``"window"``: the expectation over the
+    shift itself, ``E[(mean(x + d) - mean(x))^2]`` = ``G*mean^2 - 2 mean G*mean + mean^2`` with ``G`` the
+    Gaussian of the shift (std ``sigma_h``): exact for the mean surface where the shift is not small
+    against its curvature (the 5-10 m of a consumer GPS against hummocks of tens of metres).
+    """
+    z = np.asarray(mean_m, np.float64)
+    if sigma_h_m <= 0:
+        return np.zeros_like(z)
+    if mode == "gradient":
+        dzdy, dzdx = np.gradient(z, resolution_m)
+        return sigma_h_m**2 * (dzdx**2 + dzdy**2)
+    if mode == "window":
+        from scipy.ndimage import gaussian_filter
+
+        s = sigma_h_m / resolution_m
+        return np.maximum(gaussian_filter(z**2, s, mode="nearest") - 2.0 * z * gaussian_filter(z, s, mode="nearest")
+                          + z**2, 0.0)
+    raise ValueError(f"placement mode must be 'gradient' or 'window', got {mode!r}")
+
+
 def _georeference_sigma_m(fixes: list[Any], cfg: StackConfig) -> tuple[float, float]:
     """(vertical, horizontal per-axis) std [m] of where the GPS places the map.
 
     A consumer receiver's error is correlated over minutes (``gps_height_correlation_s``), so a short
     traverse averages few independent errors: ``sigma / sqrt(max(1, duration / correlation))``, with
     ``sigma`` the median of the fixes' ``sqrt(cov_zz)`` (sigma_rated * VDOP, DESIGN.md), resp. ``sqrt(cov_xx)``.
+    With ``placement_sigma = "per_fix"`` the horizontal one is not divided: each part of the map is displaced
+    by the receiver's error when it was seen, whose marginal std is the fixes' own however long the log.
     """
     good = [f for f in fixes if f.valid and np.all(np.isfinite(np.diag(f.covariance_enu_m2)))]
     if not good:
@@ -457,7 +606,8 @@ def _georeference_sigma_m(fixes: list[Any], cfg: StackConfig) -> tuple[float, fl
     sigma = np.sqrt(np.maximum(np.median(cov, axis=0), 0.0))
     duration = float(good[-1].t_s - good[0].t_s)
     shrink = math.sqrt(max(1.0, duration / cfg.gps_height_correlation_s))
-    return float(sigma[2] / shrink), float(np.sqrt(0.5 * (sigma[0] ** 2 + sigma[1] ** 2)) / shrink)
+    shrink_h = shrink if cfg.placement_sigma == "averaged" else 1.0
+    return float(sigma[2] / shrink), float(np.sqrt(0.5 * (sigma[0] ** 2 + sigma[1] ** 2)) / shrink_h)
 
 
 # ------------------------------------------------------------------------------------------ figures

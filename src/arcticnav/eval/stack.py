@@ -13,6 +13,10 @@ Metrics
 - map: RMS of mean - truth and the share of cells with |mean - truth| <= 2 std, within the sensed corridor
   (cells within ``corridor_m`` of the true path) and over the whole map (cells inside the true DEM); also
   the corridor RMS after removing the mean offset (the map's relief; its datum is the GPS-fused height).
+  The true path is the part driven up to the stack's last frame (``summary.json`` ``t_end_s``: a run with
+  ``until_s`` is scored on what it saw). :func:`score_map` adds, for the thesis's Table 7, the cells inside
+  the convex hull of that path and the whole simulated site (``site_m`` square centred on the world origin,
+  scored only where the map covers it, with its covered share).
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["horizon_masks_from_rows", "map_errors", "report_table", "score_stack"]
+__all__ = ["horizon_masks_from_rows", "map_errors", "report_table", "score_map", "score_stack"]
 
 
 def horizon_masks_from_rows(rows: FloatArray, height_px: int) -> NDArray[np.bool_]:
@@ -110,7 +114,8 @@ def _horizon_scores(traverse_dir: Path, stack_dir: Path) -> dict[str, Any]:
     }
 
 
-def _map_scores(traverse_dir: Path, stack_dir: Path, *, corridor_m: float, datum_sigma_m: float) -> dict[str, Any]:
+def _map_scores(traverse_dir: Path, stack_dir: Path, *, corridor_m: float, datum_sigma_m: float,
+                t_end_s: float | None = None, site_m: float | None = None) -> dict[str, Any]:
     from scipy.spatial import cKDTree
 
     from arcticnav.eval.localization import load_truth
@@ -129,14 +134,67 @@ def _map_scores(traverse_dir: Path, stack_dir: Path, *, corridor_m: float, datum
     inside = terrain.contains(gx.ravel(), gy.ravel()).reshape(gx.shape)
     truth = np.full(gx.shape, np.nan)
     truth[inside] = terrain.elevation(gx[inside], gy[inside])
-    path = load_truth(traverse_dir).position_m[:, :2]
-    dist = cKDTree(path).query(np.column_stack([gx.ravel(), gy.ravel()]))[0].reshape(gx.shape)
+    true = load_truth(traverse_dir)
+    seen = true.t_s <= t_end_s + 1e-6 if t_end_s is not None else np.ones(len(true.t_s), dtype=bool)
+    path = true.position_m[seen if seen.any() else slice(None), :2]
+    cells = np.column_stack([gx.ravel(), gy.ravel()])
+    dist = cKDTree(path).query(cells)[0].reshape(gx.shape)
     std = m.std_m if m.std_m is not None else np.full(gx.shape, np.nan)
     d = datum_sigma_m
-    return {"written": True, "corridor_m": corridor_m, "datum_sigma_m": d,
-            "corridor": map_errors(m.mean_m, std, truth, dist <= corridor_m, datum_sigma_m=d),
-            "whole_map": map_errors(m.mean_m, std, truth, np.ones_like(inside), datum_sigma_m=d),
-            "beyond_corridor": map_errors(m.mean_m, std, truth, dist > corridor_m, datum_sigma_m=d)}
+    scores: dict[str, Any] = {
+        "written": True, "corridor_m": corridor_m, "datum_sigma_m": d,
+        "path_length_m": float(np.sum(np.hypot(*np.diff(path, axis=0).T))),
+        "map_size_m": [float(m.bounds[1] - m.bounds[0]), float(m.bounds[3] - m.bounds[2])],
+        "corridor": map_errors(m.mean_m, std, truth, dist <= corridor_m, datum_sigma_m=d),
+        "whole_map": map_errors(m.mean_m, std, truth, np.ones_like(inside), datum_sigma_m=d),
+        "beyond_corridor": map_errors(m.mean_m, std, truth, dist > corridor_m, datum_sigma_m=d)}
+    if site_m is not None:
+        in_site = (np.abs(gx) <= site_m / 2) & (np.abs(gy) <= site_m / 2)
+        scores["hull"] = map_errors(m.mean_m, std, truth, _in_hull(path, cells, gx.shape), datum_sigma_m=d)
+        if (stack_dir / "elevations.csv").exists():  # the thesis's hull: of the map's elevation inputs
+            from arcticnav.io.observations import read_elevations
+
+            exy = read_elevations(stack_dir / "elevations.csv").xy
+            scores["input_hull"] = map_errors(m.mean_m, std, truth, _in_hull(exy, cells, gx.shape),
+                                              datum_sigma_m=d)
+        scores["site"] = map_errors(m.mean_m, std, truth, in_site, datum_sigma_m=d)
+        scores["site"]["covered_fraction"] = float(in_site.sum() * m.resolution_m**2 / site_m**2)
+        scores["site_m"] = site_m
+    return scores
+
+
+def _in_hull(points: FloatArray, cells: FloatArray, shape: tuple[int, ...]) -> NDArray[np.bool_]:
+    """Cells inside the convex hull of ``points`` (none when they span no area)."""
+    from scipy.spatial import Delaunay, QhullError
+
+    try:
+        return (Delaunay(points).find_simplex(cells) >= 0).reshape(shape)
+    except (QhullError, ValueError):
+        return np.zeros(shape, dtype=bool)
+
+
+def score_map(traverse_dir: str | Path, stack_dir: str | Path, *, corridor_m: float = 15.0,
+              site_m: float | None = 600.0) -> dict[str, Any]:
+    """The map alone (no trajectory or horizon scores, so quick): :func:`score_stack`'s ``map`` part.
+
+    Regions: ``corridor`` (within ``corridor_m`` of the true path driven up to the run's last frame),
+    ``hull`` (inside that path's convex hull), ``whole_map`` (every cell), ``beyond_corridor`` and ``site``
+    (the ``site_m`` x ``site_m`` square about the world origin, where the map covers it;
+    ``site.covered_fraction``). Each as :func:`map_errors`; also ``path_length_m``, ``map_size_m``, and
+    ``summary`` (the run's ``summary.json``); ``input_hull``: inside the convex hull of the map's elevation
+    observations (``elevations.csv``: the thesis's Table 7 "convex hull").
+    """
+    traverse_dir, stack_dir = Path(traverse_dir), Path(stack_dir)
+    summary_path = stack_dir / "summary.json"
+    if not summary_path.exists():
+        raise ValueError(f"{stack_dir} holds no summary.json: run the stack first (arcticnav run)")
+    summary = json.loads(summary_path.read_text())
+    datum = float(summary.get("map", {}).get("datum_sigma_m") or 0.0)
+    t_end = summary.get("localization", {}).get("t_end_s")
+    scores = _map_scores(traverse_dir, stack_dir, corridor_m=corridor_m, datum_sigma_m=datum,
+                         t_end_s=None if t_end is None else float(t_end), site_m=site_m)
+    scores["summary"] = summary
+    return scores
 
 
 def score_stack(traverse_dir: str | Path, stack_dir: str | Path, *, out_path: str | Path | None = None,
@@ -152,12 +210,14 @@ def score_stack(traverse_dir: str | Path, stack_dir: str | Path, *, out_path: st
         raise ValueError(f"{stack_dir} holds no summary.json: run the stack first (arcticnav run)")
     summary = json.loads(summary_path.read_text())
     datum = float(summary.get("map", {}).get("datum_sigma_m") or 0.0)
+    t_end = summary.get("localization", {}).get("t_end_s")
     report = {
         "traverse": str(traverse_dir),
         "stack_out": str(stack_dir),
         "trajectory": _trajectory_scores(traverse_dir, stack_dir),
         "horizon": _horizon_scores(traverse_dir, stack_dir),
-        "map": _map_scores(traverse_dir, stack_dir, corridor_m=corridor_m, datum_sigma_m=datum),
+        "map": _map_scores(traverse_dir, stack_dir, corridor_m=corridor_m, datum_sigma_m=datum,
+                           t_end_s=None if t_end is None else float(t_end)),
         "summary": summary,
     }
     path = Path(out_path) if out_path is not None else stack_dir / "report.json"
