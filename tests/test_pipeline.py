@@ -237,16 +237,22 @@ def test_pure_pieces():
     att[:, 0, 0], att[:, 1, 1] = np.radians(1.0) ** 2, np.radians(2.0) ** 2
     traj = Trajectory(np.arange(3.0), np.zeros((3, 3)), np.tile([1.0, 0, 0, 0], (3, 1)), attitude_cov_rad2=att)
     assert np.degrees(filter_attitude_sigma(traj)) == pytest.approx(np.sqrt(2.5))
-    # landmarks move by the smoothed - live difference at their creation time (ids issued in order)
+    # landmarks move by the smoothed - live difference at their creation time (the first estimate whose
+    # issued-id count exceeds the id)
     from arcticnav.pipeline import landmark_shifts_by_time
 
     t = np.linspace(0.0, 100.0, 101)
     live = Trajectory(t, np.zeros((101, 3)), np.tile([1.0, 0, 0, 0], (101, 1)))
     drift = np.column_stack([0.1 * t, np.full(101, -2.0), 0.05 * t])  # a drifting difference
     smooth = Trajectory(t, drift, np.tile([1.0, 0, 0, 0], (101, 1)))
-    shifts = landmark_shifts_by_time(np.array([0, 500, 999]), 1000, live, smooth)
-    assert shifts == pytest.approx(np.array([[0.0, -2.0, 0.0], [5.0, -2.0, 2.5], [9.99, -2.0, 4.995]]))
-    assert landmark_shifts_by_time(np.array([], dtype=np.int64), 0, live, smooth).shape == (0, 3)
+    issued = np.zeros(101, np.int64)
+    issued[10:], issued[60:], issued[90:] = 5, 8, 12  # ids 0-4 at t = 10 s, 5-7 at 60 s, 8-11 at 90 s
+    shifts = landmark_shifts_by_time(np.array([0, 4, 5, 11]), issued, live, smooth)
+    assert shifts == pytest.approx(np.array([[1.0, -2.0, 0.5], [1.0, -2.0, 0.5], [6.0, -2.0, 3.0],
+                                             [9.0, -2.0, 4.5]]))
+    assert landmark_shifts_by_time(np.array([], dtype=np.int64), issued, live, smooth).shape == (0, 3)
+    with pytest.raises(ValueError, match="one count per estimate"):
+        landmark_shifts_by_time(np.array([0]), issued[:50], live, smooth)
 
 
 def test_fallback_and_skip_when_landmarks_are_too_few(traverse, tmp_path):

@@ -208,23 +208,28 @@ class TruncatedTraverse:
         return [f for f in self._traverse.gps_fixes() if f.t_s <= self.until_s + 1e-9]
 
 
-def landmark_shifts_by_time(ids: NDArray[np.int64], ids_issued: int, source: Trajectory,
+def landmark_shifts_by_time(ids: NDArray[np.int64], issued: NDArray[np.int64], source: Trajectory,
                             target: Trajectory) -> FloatArray:
-    """(M, 3) shift [m] of each landmark from ``source``'s frame to ``target``'s, at about its creation time.
+    """(M, 3) shift [m] of each landmark from ``source``'s frame to ``target``'s, at its creation time.
 
-    The filter issues landmark ids in order (0, 1, ... ``ids_issued - 1``), so a landmark's creation time is
-    taken as ``t0 + id / ids_issued * (t_end - t0)`` over the common frames (a steady creation rate), and
-    its shift is ``target - source`` position there (x, y and z), interpolated in time. Unlike the mean
-    shift of :func:`frame_alignment`, this follows a difference that drifts along a long traverse (800 s:
-    the live filter's height error wanders over 7 m while the smoothed one stays within 0.3 m of constant).
+    ``issued`` (N,) is the filter's count of landmark ids issued up to each of ``source``'s N estimates
+    (``SlamResult.diagnostics["landmarks_issued"]``; ids are issued in order), so landmark ``i`` was
+    created at the first estimate with ``issued > i``. Its shift is ``target - source`` position there
+    (x, y and z), interpolated in time onto ``target``'s poses. Unlike the mean shift of
+    :func:`frame_alignment`, this follows a difference that drifts along a long traverse (800 s: the live
+    filter's height error wanders over 7 m while the smoothed one stays within 0.3 m of constant).
     """
+    issued = np.asarray(issued, np.int64)
+    if issued.shape != source.t_s.shape:
+        raise ValueError(f"issued must have one count per estimate ({source.t_s.shape}), got {issued.shape}")
+    ids = np.asarray(ids, np.int64)
     _common, i_s, i_t = np.intersect1d(np.round(source.t_s, 6), np.round(target.t_s, 6), return_indices=True)
-    ids = np.asarray(ids, np.float64)
     if i_s.size == 0 or ids.size == 0:
         return np.zeros((ids.size, 3))
     t = source.t_s[i_s]
     diff = target.position_m[i_t] - source.position_m[i_s]
-    t_created = t[0] + np.clip(ids / max(int(ids_issued), 1), 0.0, 1.0) * (t[-1] - t[0])
+    created = np.minimum(np.searchsorted(issued, ids, side="right"), issued.size - 1)
+    t_created = source.t_s[created]
     return np.column_stack([np.interp(t_created, t, diff[:, k]) for k in range(3)])
 
 
@@ -480,8 +485,8 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
         info["landmark_shift_xy_m"] = [float(v) for v in shift]
         info["landmark_alignment"] = cfg.landmark_alignment
         if cfg.landmark_alignment == "by_time":
-            issued = int(loc.slam.diagnostics.get("landmarks_created", int(np.max(lm.ids)) + 1))
-            shifts = landmark_shifts_by_time(lm.ids, issued, loc.slam.trajectory, poses)
+            shifts = landmark_shifts_by_time(lm.ids, loc.slam.diagnostics["landmarks_issued"],
+                                             loc.slam.trajectory, poses)
             info["landmark_shift_m_rms"] = [float(v) for v in np.sqrt(np.mean(shifts**2, axis=0))]
             lm = _moved_landmarks(lm, shifts)
         else:

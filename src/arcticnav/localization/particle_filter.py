@@ -1009,12 +1009,14 @@ def localize(
     init_state: InitialState | None = None
 
     used_compass: list[bool] = []
+    issued: list[int] = []  # landmark ids issued so far, per estimate
 
     def run(frame: Frame, feats: Features | None, yaw: float | None, ids: NDArray[np.int64] | None) -> None:
         t = time.perf_counter()
         estimates.append(pf.step(frame, feats, yaw, ids))
         ms.append(1e3 * (time.perf_counter() - t))
         used_compass.append(yaw is not None)
+        issued.append(pf._next_id)
 
     def start(first: Frame) -> ParticleFilter:
         roll_pitch = attitude_from_gravity(np.mean(imu[: max(1, min(len(imu), 10))], axis=0)) if imu else (0.0, 0.0)
@@ -1108,5 +1110,7 @@ def localize(
         "init_frames": init_frames,
         "bad_frames": bad,
         "landmarks_created": pf._next_id,
+        # ids issued up to each estimate's frame: landmark ``i`` was created at the first frame with issued > i
+        "landmarks_issued": np.array(issued, dtype=np.int64),
     }
     return SlamResult(traj, pf.landmark_map(), diagnostics, odometric)
