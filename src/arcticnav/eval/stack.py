@@ -173,6 +173,16 @@ def _in_hull(points: FloatArray, cells: FloatArray, shape: tuple[int, ...]) -> N
         return np.zeros(shape, dtype=bool)
 
 
+def _run_summary(stack_dir: Path) -> tuple[dict[str, Any], float, float | None]:
+    """A stack run's ``summary.json``, its map's datum std [m] and its last frame's time [s] (None: whole log)."""
+    summary_path = stack_dir / "summary.json"
+    if not summary_path.exists():
+        raise ValueError(f"{stack_dir} holds no summary.json: run the stack first (arcticnav run)")
+    summary = json.loads(summary_path.read_text())
+    t_end = summary.get("localization", {}).get("t_end_s")
+    return summary, float(summary.get("map", {}).get("datum_sigma_m") or 0.0), None if t_end is None else float(t_end)
+
+
 def score_map(traverse_dir: str | Path, stack_dir: str | Path, *, corridor_m: float = 15.0,
               site_m: float | None = 600.0) -> dict[str, Any]:
     """The map alone (no trajectory or horizon scores, so quick): :func:`score_stack`'s ``map`` part.
@@ -185,14 +195,9 @@ def score_map(traverse_dir: str | Path, stack_dir: str | Path, *, corridor_m: fl
     observations (``elevations.csv``: the thesis's Table 7 "convex hull").
     """
     traverse_dir, stack_dir = Path(traverse_dir), Path(stack_dir)
-    summary_path = stack_dir / "summary.json"
-    if not summary_path.exists():
-        raise ValueError(f"{stack_dir} holds no summary.json: run the stack first (arcticnav run)")
-    summary = json.loads(summary_path.read_text())
-    datum = float(summary.get("map", {}).get("datum_sigma_m") or 0.0)
-    t_end = summary.get("localization", {}).get("t_end_s")
+    summary, datum, t_end = _run_summary(stack_dir)
     scores = _map_scores(traverse_dir, stack_dir, corridor_m=corridor_m, datum_sigma_m=datum,
-                         t_end_s=None if t_end is None else float(t_end), site_m=site_m)
+                         t_end_s=t_end, site_m=site_m)
     scores["summary"] = summary
     return scores
 
@@ -205,19 +210,14 @@ def score_stack(traverse_dir: str | Path, stack_dir: str | Path, *, out_path: st
     ``summary`` (counts and timings).
     """
     traverse_dir, stack_dir = Path(traverse_dir), Path(stack_dir)
-    summary_path = stack_dir / "summary.json"
-    if not summary_path.exists():
-        raise ValueError(f"{stack_dir} holds no summary.json: run the stack first (arcticnav run)")
-    summary = json.loads(summary_path.read_text())
-    datum = float(summary.get("map", {}).get("datum_sigma_m") or 0.0)
-    t_end = summary.get("localization", {}).get("t_end_s")
+    summary, datum, t_end = _run_summary(stack_dir)
     report = {
         "traverse": str(traverse_dir),
         "stack_out": str(stack_dir),
         "trajectory": _trajectory_scores(traverse_dir, stack_dir),
         "horizon": _horizon_scores(traverse_dir, stack_dir),
         "map": _map_scores(traverse_dir, stack_dir, corridor_m=corridor_m, datum_sigma_m=datum,
-                           t_end_s=None if t_end is None else float(t_end)),
+                           t_end_s=t_end),
         "summary": summary,
     }
     path = Path(out_path) if out_path is not None else stack_dir / "report.json"
