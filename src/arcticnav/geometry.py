@@ -1,4 +1,5 @@
-"""Rotations (Hamilton quaternions, w x y z), frame conventions and ENU <-> geodetic conversion.
+"""Rotations (Hamilton quaternions, w x y z), frame conventions, ENU <-> geodetic conversion, and two
+plain helpers on metric grids and points (:func:`in_box`, :func:`hillshade`).
 
 The world frame of a traverse is a local transverse Mercator projection centred on its geodetic origin
 (DESIGN.md): its x, y are east and north in metres and agree with a tangent-plane ENU frame to a few
@@ -138,3 +139,20 @@ def enu_to_geodetic(enu_m: ArrayLike, origin: GeodeticOrigin) -> FloatArray:
     _, inverse = _transformers(origin)
     lon, lat = inverse.transform(enu[..., 0], enu[..., 1])
     return np.stack([lat, lon, enu[..., 2] + origin.alt_m], axis=-1)
+
+
+def in_box(xy: ArrayLike, box: tuple[float, float, float, float]) -> NDArray[np.bool_]:
+    """(N,) True where the points ``xy`` (N, 2) lie in ``box = (xmin, xmax, ymin, ymax)`` (edges included)."""
+    p = np.asarray(xy, dtype=np.float64)
+    return (p[:, 0] >= box[0]) & (p[:, 0] <= box[1]) & (p[:, 1] >= box[2]) & (p[:, 1] <= box[3])
+
+
+def hillshade(z: ArrayLike, cell_m: float, *, azimuth_deg: float = 315.0, altitude_deg: float = 40.0) -> FloatArray:
+    """Lambertian hillshade in [0, 1] of a height grid whose rows run south to north (row 0 south; flip a
+    north-up raster before and after), lit from ``azimuth_deg`` (clockwise from north) at ``altitude_deg``."""
+    dzdy, dzdx = np.gradient(np.asarray(z, dtype=np.float64), cell_m)
+    az, alt = np.radians(azimuth_deg), np.radians(altitude_deg)
+    light = np.array([np.sin(az) * np.cos(alt), np.cos(az) * np.cos(alt), np.sin(alt)])
+    normal = np.stack([-dzdx, -dzdy, np.ones_like(dzdx)], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    return np.clip(normal @ light, 0.0, 1.0)

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.config import StackConfig, save_yaml
-from arcticnav.geometry import quat_multiply, quat_to_matrix
+from arcticnav.geometry import hillshade, in_box, quat_multiply, quat_to_matrix
 from arcticnav.mapping.gp import ElevationObs, SlopeObs
 from arcticnav.types import Frame, Pose, Trajectory
 
@@ -144,10 +144,14 @@ def frame_alignment(source: Trajectory, target: Trajectory) -> FloatArray:
     horizontal mean shift: a rotation fitted over a short path is ill-conditioned (15 deg on a 6 m drive)
     and the smoothed height is no better than the filter's.
     """
+    _t, diff = _position_differences(source, target)
+    return np.mean(diff[:, :2], axis=0) if len(diff) else np.zeros(2)
+
+
+def _position_differences(source: Trajectory, target: Trajectory) -> tuple[FloatArray, FloatArray]:
+    """(K,) times and (K, 3) ``target - source`` positions [m] at the poses both trajectories hold."""
     _common, i_s, i_t = np.intersect1d(np.round(source.t_s, 6), np.round(target.t_s, 6), return_indices=True)
-    if i_s.size == 0:
-        return np.zeros(2)
-    return np.mean(target.position_m[i_t, :2] - source.position_m[i_s, :2], axis=0)
+    return source.t_s[i_s], target.position_m[i_t] - source.position_m[i_s]
 
 
 def filter_attitude_sigma(traj: Trajectory) -> float | None:
@@ -223,11 +227,9 @@ def landmark_shifts_by_time(ids: NDArray[np.int64], issued: NDArray[np.int64], s
     if issued.shape != source.t_s.shape:
         raise ValueError(f"issued must have one count per estimate ({source.t_s.shape}), got {issued.shape}")
     ids = np.asarray(ids, np.int64)
-    _common, i_s, i_t = np.intersect1d(np.round(source.t_s, 6), np.round(target.t_s, 6), return_indices=True)
-    if i_s.size == 0 or ids.size == 0:
+    t, diff = _position_differences(source, target)
+    if t.size == 0 or ids.size == 0:
         return np.zeros((ids.size, 3))
-    t = source.t_s[i_s]
-    diff = target.position_m[i_t] - source.position_m[i_s]
     created = np.minimum(np.searchsorted(issued, ids, side="right"), issued.size - 1)
     t_created = source.t_s[created]
     return np.column_stack([np.interp(t_created, t, diff[:, k]) for k in range(3)])
@@ -244,10 +246,6 @@ def _moved_landmarks(lm: Any, shift_m: FloatArray) -> Any:
     else:
         shifted += shift
     return LandmarkMap(lm.ids.copy(), shifted, lm.covariance_m2.copy(), lm.initial_range_m.copy())
-
-
-def _inside(xy: FloatArray, bounds: tuple[float, float, float, float]) -> NDArray[np.bool_]:
-    return (xy[:, 0] >= bounds[0]) & (xy[:, 0] <= bounds[1]) & (xy[:, 1] >= bounds[2]) & (xy[:, 1] <= bounds[3])
 
 
 def _path_elevations(traj: Trajectory, *, spacing_m: float, base_above_ground_m: float) -> ElevationObs:
@@ -282,7 +280,7 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
     """
     from arcticnav.io.bag import open_traverse
     from arcticnav.io.trajectory import write_landmarks_csv, write_tum
-    from arcticnav.localization.traverse import localization_config, localize_frames
+    from arcticnav.localization.traverse import localize_frames
 
     cfg = config or StackConfig()
     report: ProgressFn = on_progress or (lambda _stage, _fraction: None)
@@ -302,8 +300,7 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
     loc_cfg = cfg.localization
     if "gps_sigma_rated_m" not in loc_cfg.model_fields_set and math.isfinite(traverse.gps_sigma_rated_m) \
             and traverse.gps_sigma_rated_m > 0:
-        loc_cfg = localization_config(None, particles=None, gps_sigma_m=traverse.gps_sigma_rated_m,
-                                      traverse_gps_sigma_m=traverse.gps_sigma_rated_m, base=loc_cfg)
+        loc_cfg = loc_cfg.model_copy(update={"gps_sigma_rated_m": traverse.gps_sigma_rated_m})
     cfg = cfg.model_copy(update={"localization": loc_cfg})
     save_yaml(cfg, out / "config.yaml")
     timings: dict[str, float] = {}
@@ -498,7 +495,7 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
         ok = np.all(np.isfinite(lm.position_m), 1) & np.all(np.isfinite(lm.covariance_m2), (1, 2))
         keep = np.zeros(len(lm), dtype=bool)
         keep[ok] = select_landmarks(lm.covariance_m2[ok], lm.initial_range_m[ok], selection=selection)
-        keep &= _inside(lm.position_m[:, :2], bounds)
+        keep &= in_box(lm.position_m[:, :2], bounds)
         info["landmarks_selected"] = int(keep.sum())
         if keep.sum() >= cfg.min_landmarks:
             elevations = ElevationObs(lm.position_m[keep, :2], lm.position_m[keep, 2], lm.covariance_m2[keep, 2, 2])
@@ -514,7 +511,7 @@ def _terrain_map(loc: Any, poses: Trajectory, vision: dict[str, Any], origin: An
         skipped["slopes"] = "use_slopes = false: the map from the elevations alone"
         xy = xy[:0]
     if len(xy):
-        in_map = _inside(xy, bounds)
+        in_map = in_box(xy, bounds)
         xy, g, v, s = xy[in_map], g[in_map], v[in_map], s[in_map]
     if len(xy):
         with_path = mcfg.attitude_sigma is not None
@@ -618,17 +615,6 @@ def _georeference_sigma_m(fixes: list[Any], cfg: StackConfig) -> tuple[float, fl
 # ------------------------------------------------------------------------------------------ figures
 
 
-def _hillshade(z: FloatArray, cell_m: float) -> FloatArray:
-    """Lambertian shade in [0, 1] of a north-up grid, lit from the north-west at 40 deg."""
-    dzdy, dzdx = np.gradient(z, cell_m)
-    dzdy = -dzdy  # rows run north to south
-    az, alt = np.radians(315.0), np.radians(40.0)
-    light = np.array([np.sin(az) * np.cos(alt), np.cos(az) * np.cos(alt), np.sin(alt)])
-    normal = np.stack([-dzdx, -dzdy, np.ones_like(z)], axis=-1)
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    return np.clip(normal @ light, 0.0, 1.0)
-
-
 def _map_figure(path: Path, tif: Path, poses: Trajectory, elevations_xy: FloatArray, slopes_xy: FloatArray,
                 info: dict[str, Any]) -> None:
     """Mean (hillshade + contours) and std panels with the estimated path and the map's elevations."""
@@ -647,7 +633,8 @@ def _map_figure(path: Path, tif: Path, poses: Trajectory, elevations_xy: FloatAr
     ys = ymax - res * (0.5 + np.arange(m.mean_m.shape[0]))
     fig, axes = plt.subplots(1, 2, figsize=(14, 6.5))
     ax = axes[0]
-    ax.imshow(_hillshade(m.mean_m, res), extent=extent, cmap="gray", vmin=0, vmax=1.2)
+    shade = hillshade(m.mean_m[::-1], res)[::-1]  # the raster is north-up, hillshade wants south-up rows
+    ax.imshow(shade, extent=extent, cmap="gray", vmin=0, vmax=1.2)
     im = ax.imshow(m.mean_m, extent=extent, cmap="terrain", alpha=0.45)
     cs = ax.contour(xs, ys, m.mean_m, levels=15, colors="k", linewidths=0.4, alpha=0.6)
     ax.clabel(cs, fontsize=6, fmt="%.0f")

@@ -13,6 +13,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from arcticnav.geometry import hillshade  # noqa: E402
 from arcticnav.io import ground_truth, open_traverse  # noqa: E402
 from arcticnav.io.geotiff import read_terrain_tif  # noqa: E402
 
@@ -45,16 +46,6 @@ def contact_sheet(traverse_dir: str | Path, out_png: str | Path, *, n: int = 12,
     fig.savefig(out, dpi=80)
     plt.close(fig)
     return out
-
-
-def hillshade(z: np.ndarray, cell_m: float, *, azimuth_deg: float = 315.0, altitude_deg: float = 40.0) -> np.ndarray:
-    """Lambertian hillshade in [0, 1] of a south-to-north grid."""
-    dzdy, dzdx = np.gradient(z, cell_m)
-    az, alt = np.radians(azimuth_deg), np.radians(altitude_deg)
-    light = np.array([np.sin(az) * np.cos(alt), np.cos(az) * np.cos(alt), np.sin(alt)])
-    normal = np.stack([-dzdx, -dzdy, np.ones_like(z)], axis=-1)
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-    return np.clip(normal @ light, 0.0, 1.0)
 
 
 def traverse_map(traverse_dir: str | Path, out_png: str | Path, *, margin_m: float = 40.0) -> Path:

@@ -42,17 +42,13 @@ class TraverseLocalization:
 
 
 def localization_config(config_file: Path | None, *, particles: int | None, gps_sigma_m: float | None,
-                        traverse_gps_sigma_m: float, base: LocalizationConfig | None = None) -> LocalizationConfig:
-    """The filter's configuration: a YAML file (or ``base``, or the defaults), then the overrides.
+                        traverse_gps_sigma_m: float) -> LocalizationConfig:
+    """The filter's configuration: a YAML file (or the defaults), then the command-line overrides.
 
-    The rated GPS sigma comes from ``gps_sigma_m`` (``--gps-sigma``), else the file (or ``base``), else the
-    traverse's own metadata (``gps_sigma_rated_m``, recorded by the simulator or the logger), else the
-    default 10 m.
+    The rated GPS sigma comes from ``gps_sigma_m`` (``--gps-sigma``), else the file, else the traverse's
+    own metadata (``gps_sigma_rated_m``, recorded by the simulator or the logger), else the default 10 m.
     """
-    if config_file is not None:
-        cfg = load_yaml(config_file, LocalizationConfig)
-    else:
-        cfg = base if base is not None else LocalizationConfig()
+    cfg = load_yaml(config_file, LocalizationConfig) if config_file is not None else LocalizationConfig()
     update: dict = {}
     if particles is not None:
         if particles < 1:
@@ -62,7 +58,7 @@ def localization_config(config_file: Path | None, *, particles: int | None, gps_
         if not gps_sigma_m > 0:
             raise ValueError(f"--gps-sigma must be positive, got {gps_sigma_m}")
         update["gps_sigma_rated_m"] = gps_sigma_m
-    elif config_file is None and base is None and math.isfinite(traverse_gps_sigma_m) and traverse_gps_sigma_m > 0:
+    elif config_file is None and math.isfinite(traverse_gps_sigma_m) and traverse_gps_sigma_m > 0:
         update["gps_sigma_rated_m"] = traverse_gps_sigma_m
     return cfg.model_copy(update=update)
 

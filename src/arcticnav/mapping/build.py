@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from arcticnav.config import MappingConfig
+from arcticnav.geometry import in_box
 from arcticnav.mapping.gp import ElevationObs, GridPrediction, SlopeObs, TerrainGP
 
 __all__ = ["build_map", "fit_subset_bounds"]
@@ -85,7 +86,7 @@ def build_map(
         if elevations is None:
             raise ValueError("the tiled map's hyperparameter fit needs elevation observations")
         box = fit_subset_bounds(elevations, 2.0 * cfg.tile_m)
-        e_sub = elevations.subset(_inside(elevations.xy, box))
+        e_sub = elevations.subset(in_box(elevations.xy, box))
         s_sub = None if slopes is None else _subset_or_none(slopes, box)
         if s_sub is not None and gp.attitude_bias is not None:
             s_sub = s_sub.with_used_knots()  # the box's stretch of path only (the exact OU marginal)
@@ -104,12 +105,8 @@ def build_map(
     return grid, info
 
 
-def _inside(xy: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
-    return (xy[:, 0] >= box[0]) & (xy[:, 0] <= box[1]) & (xy[:, 1] >= box[2]) & (xy[:, 1] <= box[3])
-
-
 def _subset_or_none(slopes: SlopeObs, box: tuple[float, float, float, float]) -> SlopeObs | None:
-    m = _inside(slopes.xy, box)
+    m = in_box(slopes.xy, box)
     return slopes.subset(m) if m.any() else None
 
 

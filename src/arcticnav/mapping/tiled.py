@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from arcticnav.geometry import in_box
 from arcticnav.mapping.gp import (
     AttitudeBias,
     ElevationObs,
@@ -120,10 +121,6 @@ def _blend_weights(tile: Tile, x: FloatArray, y: FloatArray, overlap_m: float) -
     return np.outer(wy, wx).astype(np.float32)
 
 
-def _select(xy: FloatArray, box: tuple[float, float, float, float]) -> NDArray[np.bool_]:
-    return (xy[:, 0] >= box[0]) & (xy[:, 0] <= box[1]) & (xy[:, 1] >= box[2]) & (xy[:, 1] <= box[3])
-
-
 def fit_tile(
     tile: Tile,
     elevations: ElevationObs | None,
@@ -191,11 +188,11 @@ def _tile_inputs(tile: Tile, elev: ElevationObs | None, slopes: SlopeObs | None,
     """
     e = s = None
     if elev is not None:
-        m = _select(elev.xy, tile.data)
+        m = in_box(elev.xy, tile.data)
         if m.any():
             e = ElevationObs(elev.xy[m], elev.z[m] - plane(elev.xy[m]), elev.var[m])
     if slopes is not None:
-        m = _select(slopes.xy, tile.data)
+        m = in_box(slopes.xy, tile.data)
         if m.any():
             sub = slopes.subset(m)
             path: dict = {}
