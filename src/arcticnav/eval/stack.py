@@ -34,10 +34,12 @@ __all__ = ["horizon_masks_from_rows", "map_errors", "report_table", "score_map",
 
 
 def horizon_masks_from_rows(rows: FloatArray, height_px: int) -> NDArray[np.bool_]:
-    """(H, W) ground mask of one frame's horizon rows (True at and below the first ground row)."""
+    """(H, W) ground mask of one frame's stored horizon rows, as HL built it
+    (:func:`arcticnav.vision.horizon.mask_from_rows`); a NaN row (no horizon stored) is no ground."""
+    from arcticnav.vision.horizon import mask_from_rows
+
     r = np.asarray(rows, np.float64)
-    r = np.where(np.isfinite(r), r, height_px)
-    return np.arange(height_px)[:, None] >= r[None, :]
+    return mask_from_rows(np.where(np.isfinite(r), r, height_px), height_px)
 
 
 def map_errors(mean_m: FloatArray, std_m: FloatArray, truth_m: FloatArray, where: NDArray[np.bool_], *,
