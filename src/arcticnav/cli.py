@@ -137,18 +137,9 @@ def _stage_progress() -> Iterator:
 
 
 def _stack_config(config_file: Path | None):
-    from pydantic import ValidationError
-
     from arcticnav.config import StackConfig, load_yaml
 
-    if config_file is None:
-        return StackConfig()
-    try:
-        return load_yaml(config_file, StackConfig)
-    except ValidationError as exc:  # one line naming the field, not pydantic's multi-line report
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise ValueError(f"{config_file}: {where}: {first['msg']} (StackConfig, docs/pipeline.md)") from None
+    return StackConfig() if config_file is None else load_yaml(config_file, StackConfig)
 
 
 def _echo_stack_summary(summary: dict, out: Path) -> None:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, ValidationError
 
 
 class _Model(BaseModel):
@@ -173,13 +173,22 @@ def weather_preset(name: str, **overrides: object) -> WeatherConfig:
 
 
 def load_yaml(path: str | Path, model: type[_Model] = SimConfig) -> _Model:
-    """Load a YAML file into ``model`` (unknown keys are an error)."""
+    """Load a YAML file into ``model`` (unknown keys are an error).
+
+    Raises ValueError with one line naming the file, the first bad field and why (pydantic's own report
+    spans several lines, and the command line shows only the first).
+    """
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except (OSError, yaml.YAMLError) as exc:
         raise ValueError(f"cannot read config {path}: {exc}") from exc
-    return model.model_validate(data)
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"]) or "(top level)"
+        raise ValueError(f"{path}: {where}: {first['msg']} ({model.__name__})") from None
 
 
 def save_yaml(config: BaseModel, path: str | Path) -> None:
