@@ -45,14 +45,10 @@ def _domain_errors(ctx: typer.Context) -> Iterator[None]:
 
 @contextmanager
 def _progress(description: str) -> Iterator:
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    with Progress(
-        TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-        TimeElapsedColumn(), TimeRemainingColumn(), transient=False,
-    ) as bar:
-        task = bar.add_task(description, total=1.0)
-        yield lambda fraction: bar.update(task, completed=fraction)
+    """One progress bar; yields ``update(fraction)``."""
+    with _stage_progress() as update:
+        update(description, 0.0)
+        yield lambda fraction: update(description, fraction)
 
 
 def _sim_config(
