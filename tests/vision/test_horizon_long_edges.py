@@ -117,6 +117,19 @@ def test_line_skip_leaves_a_transition_row_and_texture_alone():
     assert skip.tolist() == [0, 2, 0, 0]
 
 
+def test_line_skip_polarity_keeps_a_bright_rim_as_ground():
+    # the lit crest of the ground: two rows brighter than both the background (216) and the ground
+    # below (220), a ramp that darkens away from the edge (as on the simulated cirque sites)
+    rim = np.array([216, 216, 216, 216, 225, 224, 221, 220, 220, 220], dtype=np.float32)
+    dark = np.array([219, 219, 219, 219, 190, 198, 205, 205, 205, 205], dtype=np.float32)
+    raw = np.stack([rim, dark], axis=1).copy()
+    k = np.full(2, 4, np.int64)
+    cols = np.arange(2)
+    assert _line_skip(raw, k, cols, max_px=2, tol=2.0).tolist() == [0, 2]  # default: dark lines only
+    assert _line_skip(raw, k, cols, max_px=2, tol=2.0, polarity=0).tolist() == [2, 2]
+    assert _line_skip(raw, k, cols, max_px=2, tol=2.0, polarity=1).tolist() == [2, 0]
+
+
 def test_column_share_matches_the_numpy_formula():
     rng = np.random.default_rng(3)
     gray = rng.integers(0, 256, (37, 29), dtype=np.uint8)

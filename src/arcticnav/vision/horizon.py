@@ -27,7 +27,7 @@ the normalisation constant ``alpha`` of eqs 12-13 is ``1 / (sqrt(3) * (p99 - p1)
 intensity, so the colour weights adapt to the contrast of the frame (white-out included) instead of to
 the full 0-255 range; the Gaussian kernel of eq 16 is unnormalised (peak 1). With a pose in ground
 mode a second edge pass adds long, faint edges near the predicted horizon (step 2b), and the refined
-line is moved below a thin extremal line at the boundary (:func:`_line_skip`). In ground mode the
+line is moved below a thin dark line at the boundary (:func:`_line_skip`). In ground mode the
 refinement also snaps each column to the nearest one-row step, and region stages then move runs of
 columns where the line is off the drivable surface's far edge: up to the lower end of uniform fog
 (:func:`fog_skip`), down past a mountain's snowy foot (:func:`foot_skip`), and to the top row where
@@ -903,8 +903,8 @@ def _dp_path(score: NDArray[np.float32], max_step: int, step_cost: float) -> NDA
 
 def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px: int, max_step: int = 2,
                 step_cost: float = 0.15, offset_cost: float = 0.3, smooth_px: float = 2.0,
-                line_px: int = 0, line_tol: float = 2.0, snap_px: int = 0, snap_margin: float = 3.0
-                ) -> NDArray[np.float64]:
+                line_px: int = 0, line_tol: float = 2.0, line_polarity: int = -1, snap_px: int = 0,
+                snap_margin: float = 3.0) -> NDArray[np.float64]:
     """Snap a coarse horizon to the strongest vertical step edge in a band around it, at full resolution.
 
     Per column ``x`` and offset ``o`` in ``[-radius_px, radius_px]`` the step response at the boundary
@@ -916,8 +916,8 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     ``|o| / radius_px`` (a weak pull to the coarse line where there is no edge, as in white-out); a
     dynamic programme then finds the best path whose offset changes by at most ``max_step`` px per column
     at ``step_cost`` per px. With ``line_px > 0`` the boundary then moves down over up to ``line_px``
-    rows of a thin extremal line (:func:`_line_skip`, tolerance ``line_tol``) where the ramp walk did
-    not move it. With ``snap_px > 0`` each column's boundary is first moved, within ``snap_px`` rows, to
+    rows of a thin extremal line (:func:`_line_skip`, tolerance ``line_tol``, ``line_polarity``) where
+    the ramp walk did not move it. With ``snap_px > 0`` each column's boundary is first moved, within ``snap_px`` rows, to
     the largest one-row step of the unsmoothed band (of the local polarity) where that step exceeds the
     one at the path by more than ``snap_margin`` levels (:func:`_snap_kernel`): the smoothing along the
     line blurs the one-row staircase of a slanted edge, and the path can sit one row off on it.
@@ -954,7 +954,8 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
         path = k - pad
     shift = _ramp_shift(raw, k, cols, walk_px=pad - 4)
     if line_px > 0:
-        shift = shift + _line_skip(raw, k, cols, max_px=line_px, tol=line_tol) * (shift == 0)
+        shift = shift + _line_skip(raw, k, cols, max_px=line_px, tol=line_tol,
+                                       polarity=line_polarity) * (shift == 0)
     return _clip(base + path - radius_px + shift, 0, h - 1).astype(np.float64)
 
 
@@ -982,7 +983,7 @@ def _snap_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], sgn: NDArray[np
 
 
 def _line_skip(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np.int64], *, max_px: int,
-               tol: float, departure: float = 0.25) -> NDArray[np.int64]:
+               tol: float, departure: float = 0.25, polarity: int = -1) -> NDArray[np.int64]:
     """Rows to move each column's boundary down over a thin extremal line at the boundary.
 
     A far ground edge often shows as a thin line one or two rows high, darker (or brighter) than both
@@ -993,15 +994,19 @@ def _line_skip(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np.
     above the boundary) and the ground level ``g`` (mean of rows ``k + max_px .. k + max_px + 2``),
     row ``k + i`` (``i < max_px``, consecutively from ``i = 0``) is skipped when it lies outside
     ``[min(a, g) - t, max(a, g) + t]`` with ``t = tol + departure * |g - a|``, while the three ground
-    rows stay within ``t`` of ``g`` (a uniform region, not texture). Returns the shift in rows (>= 0).
+    rows stay within ``t`` of ``g`` (a uniform region, not texture). ``polarity`` picks the lines
+    skipped: -1 (default) only lines darker than the interval, +1 only brighter ones, 0 both. A bright
+    line is more often the lit crest of the drivable ground itself, the first rows of a ramp that
+    darkens away from the edge: skipping both polarities cost the simulated cirque/overcast site 10 of
+    its pixel-exact frames (docs/roi.md). Returns the shift in rows (>= 0).
     """
     return _line_skip_kernel(np.ascontiguousarray(raw, dtype=np.float32), np.asarray(k, np.int64),
-                             np.asarray(cols, np.int64), int(max_px), float(tol), float(departure))
+                             np.asarray(cols, np.int64), int(max_px), float(tol), float(departure), int(polarity))
 
 
 @numba.njit(cache=True)
 def _line_skip_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np.int64], max_px: int,
-                      tol: float, departure: float) -> NDArray[np.int64]:
+                      tol: float, departure: float, polarity: int) -> NDArray[np.int64]:
     """Per-column loop of :func:`_line_skip` (rows clipped to the band)."""
     nrow = raw.shape[0]
     skip = np.zeros(cols.shape[0], np.int64)
@@ -1019,7 +1024,7 @@ def _line_skip_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDAr
         lo, hi = min(a, g) - t, max(a, g) + t
         for i in range(max_px):
             v = px[3 + i]
-            if lo <= v <= hi:
+            if lo <= v <= hi or (polarity > 0 and v < lo) or (polarity < 0 and v > hi):
                 break
             skip[c] += 1
     return skip
@@ -1313,6 +1318,7 @@ def extract_horizon(
     long_gate: float = 0.25,
     line_skip_px: int = 2,
     line_skip_tol: float = 2.0,
+    line_skip_polarity: int = -1,
     snap_px: int = 1,
     ground_to_top: bool = True,
     fog_depth_px: int = 12,
@@ -1374,8 +1380,9 @@ def extract_horizon(
         trusted); otherwise (rising terrain) they are dropped. ``long_edge_percentile=None`` turns the
         pass off.
     line_skip_px, line_skip_tol : ground mode: after the refinement, the boundary moves down over up to
-        this many rows of a thin line at the boundary that is darker or brighter than both the
-        background above and the uniform ground below (:func:`_line_skip`); 0 turns it off.
+        this many rows of a thin line at the boundary that is darker than both the background above
+        and the uniform ground below (:func:`_line_skip`); 0 turns it off.
+    line_skip_polarity : the lines skipped: -1 (default) dark ones, +1 bright ones, 0 both.
     snap_px : ground mode: the refinement moves each column's boundary by up to this many rows to the
         largest one-row step nearby (:func:`refine_rows`; the along-line smoothing blurs the staircase of
         a slanted edge); 0 turns it off.
@@ -1537,6 +1544,7 @@ def extract_horizon(
         if refine_px > 0:
             rows = refine_rows(gray_full, _clip(rows, 0.0, h_full - 1.0), radius_px=refine_px,
                                line_px=line_skip_px if not sky else 0, line_tol=line_skip_tol,
+                               line_polarity=line_skip_polarity,
                                snap_px=snap_px if not sky else 0)
         if not sky and ground_to_top:
             rows = np.where(above_image, 0.0, rows)  # no boundary in view: the refinement has none to snap to
