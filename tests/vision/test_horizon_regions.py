@@ -7,7 +7,7 @@ import pytest
 
 from arcticnav.geometry import matrix_to_quat
 from arcticnav.types import CameraModel, Pose
-from arcticnav.vision.horizon import extract_horizon, fog_skip, foot_skip
+from arcticnav.vision.horizon import extract_horizon, fog_skip, foot_skip, top_rows
 
 H, W = 480, 640
 EDGE = 200  # first row of the drivable far snow in the foot scenes
@@ -180,6 +180,23 @@ def test_ground_to_top_keeps_a_wall_that_fills_the_view():
     assert np.mean(off.rows[right] == 0.0) < 0.5  # the scene needs the rule
     truth = np.maximum(np.ceil(edge[:180]), 0.0)
     assert np.mean(np.abs(on.rows[:180] - truth) <= 1.0) >= 0.9
+
+
+def test_top_rows_fills_columns_with_no_boundary_in_view():
+    # columns 0-3: snow texture (180-186) fills the top rows, the line sits on it at rows 1-7;
+    # columns 4-5: a darker mountain (172) in rows 0-1 above the snow keeps its boundary at row 2;
+    # column 6: a boundary deeper than top_px stays; column 7: already at the top
+    rng = np.random.default_rng(5)
+    gray = rng.integers(180, 187, (40, 8)).astype(np.uint8)
+    gray[0:2, 4:6] = 172
+    rows = np.array([1.0, 3.0, 5.0, 7.0, 2.0, 2.0, 12.0, 0.0])
+    np.testing.assert_array_equal(top_rows(gray, rows), [0.0, 0.0, 0.0, 0.0, 2.0, 2.0, 12.0, 0.0])
+    # one pixel above the line outside the ground's range by more than tol keeps the column
+    gray[0, 1] = 196
+    np.testing.assert_array_equal(top_rows(gray, rows)[1], 3.0)
+    # off, and a too-small image, leave the rows alone
+    np.testing.assert_array_equal(top_rows(gray, rows, top_px=0), rows)
+    np.testing.assert_array_equal(top_rows(gray[:10], rows), rows)
 
 
 def test_foot_skip_bridges_stray_columns():

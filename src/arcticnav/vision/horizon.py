@@ -1162,6 +1162,36 @@ def fog_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: in
                                                               float(ground_tol)), run_frac, gap_px)
 
 
+def top_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, top_px: int = 8, ground_px: int = 6,
+             tol: float = 2.0) -> NDArray[np.float64]:
+    """Move boundaries near the top of the image with no boundary in view to row 0.
+
+    Where rising ground fills a column up to the top of the image, the refinement has no step to snap
+    to and follows snow texture a few rows below the top, continuing the boundary of the neighbouring
+    columns (cirque/overcast: 10 of the 16 frames between 0.014 and 0.15 % misclassified). Per column
+    with its boundary ``k`` (first ground row) in ``1..top_px``, the rows above it are ground too when
+    every one of them lies within ``tol`` grey levels of the range of the ``ground_px`` rows from ``k``
+    down: nothing above the line differs from the ground below it. Those columns get row 0; a sky,
+    cloud or mountain above the line that differs from the snow keeps it. Returns new rows.
+    """
+    if top_px < 1 or gray.shape[0] < top_px + ground_px + 1:
+        return rows
+    cols = np.flatnonzero((rows >= 1.0) & (rows < top_px + 1.0))
+    if not cols.size:  # the common case: no boundary near the top
+        return rows
+    k = rows[cols].astype(np.int64)[None, :]
+    band = gray[: top_px + ground_px, cols].astype(np.int16)  # (top_px + ground_px, columns near the top)
+    r = np.arange(band.shape[0])[:, None]
+    ground = (r >= k) & (r < k + ground_px)
+    above = r < k
+    big, small = np.int16(32767), np.int16(-32768)
+    g_lo, g_hi = np.where(ground, band, big).min(axis=0), np.where(ground, band, small).max(axis=0)
+    a_lo, a_hi = np.where(above, band, big).min(axis=0), np.where(above, band, small).max(axis=0)
+    out = rows.copy()
+    out[cols[(a_lo >= g_lo - tol) & (a_hi <= g_hi + tol)]] = 0.0
+    return out
+
+
 @numba.njit(cache=True)
 def _median_filter_1d(v: NDArray[np.int64], half: int) -> NDArray[np.int64]:
     """Running median over ``2 half + 1`` neighbouring entries (the window shrinks symmetrically at the
@@ -1321,6 +1351,7 @@ def extract_horizon(
     line_skip_polarity: int = -1,
     snap_px: int = 1,
     ground_to_top: bool = True,
+    ground_to_top_px: int = 8,
     fog_depth_px: int = 12,
     foot_depth_px: int = 30,
     foot_run_frac: float = 0.04,
@@ -1388,6 +1419,9 @@ def extract_horizon(
         a slanted edge); 0 turns it off.
     ground_to_top : ground mode: where the traced horizon lies above the image (rising terrain fills
         the column), the ground reaches the top row; the refinement is not allowed to move it down.
+    ground_to_top_px : with ``ground_to_top``, a refined boundary within this many rows of the top with
+        nothing above it that the ground below does not have also moves to the top row
+        (:func:`top_rows`); 0: only where the traced horizon lies above the image.
     fog_depth_px : ground mode: after the refinement, runs where the line lies up to this many rows
         below the lower end of uniform fog, with ground-like rows between, are moved up to the fog's
         end (:func:`fog_skip`); 0 turns it off.
@@ -1554,6 +1588,9 @@ def extract_horizon(
         if not sky and foot_depth_px > 0:
             rows = foot_skip(gray_full, _clip(rows, 0.0, h_full - 1.0), depth_px=foot_depth_px,
                              run_frac=foot_run_frac, gap_px=skip_gap_px)
+        if not sky and ground_to_top and ground_to_top_px > 0:
+            # last: a line the foot skip moved off a mountain's top rows is no boundary-free column
+            rows = top_rows(gray_full, _clip(rows, 0.0, h_full - 1.0), top_px=ground_to_top_px)
         degraded = False
     else:
         pieces = []
