@@ -94,6 +94,19 @@ def _strip_image(above: float, strip: list[float], ground: float, *, width: int 
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
+def test_foot_skip_moves_a_line_with_no_step_under_it():
+    # the line (row 52) lies inside a smooth face (210, as above it) that ends 9 levels below the far
+    # snow (219) at row 58: a uniform strip too faint for a foot, but the line marks no boundary at all
+    img = _strip_image(210.0, [210.0] * 18, 219.0)
+    rows = np.full(200, 52.0)
+    assert np.mean(foot_skip(img, rows) == 58.0) >= 0.95
+    assert np.array_equal(foot_skip(img, rows, edgeless=-1.0), rows)  # the shading-band rule alone keeps it
+    # the same strip under a line on a real step (195 above it) is a shading band: no move
+    img = _strip_image(195.0, [210.0] * 18, 219.0)
+    rows = np.full(200, 40.0)
+    assert np.array_equal(foot_skip(img, rows), rows)
+
+
 def test_foot_skip_rules_on_constructed_columns():
     ramp = list(np.linspace(150.0, 195.0, 12))
     rows = np.full(200, 40.0)

@@ -1032,7 +1032,7 @@ def _line_skip_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDAr
 
 @numba.njit(cache=True)
 def _foot_kernel(gray: NDArray[np.uint8], rows: NDArray[np.int64], depth: int, plateau: int, plateau_tol: float,
-                 margin: float, min_step: float, ramp: float, dark: float) -> NDArray[np.int64]:
+                 margin: float, min_step: float, ramp: float, dark: float, edgeless: float) -> NDArray[np.int64]:
     """Per column of :func:`foot_skip`: the lowest qualifying far-edge row within ``depth`` rows below
     ``rows[x]``, or -1."""
     h, w = gray.shape
@@ -1055,6 +1055,8 @@ def _foot_kernel(gray: NDArray[np.uint8], rows: NDArray[np.int64], depth: int, p
         a /= max(na, 1)
         if a >= m - margin:
             continue
+        b = (float(gray[r, x]) + float(gray[r + 1, x]) + float(gray[r + 2, x])) / 3.0
+        unsupported = abs(b - a) <= edgeless  # no step at the line: it lies inside one smooth region
         smax, smin, ssum = float(gray[r, x]), float(gray[r, x]), float(gray[r, x])  # strip rows r..y-1
         for y in range(r + 1, y_end):
             if y >= r + 2 and float(gray[y, x]) - float(gray[y - 1, x]) >= min_step:
@@ -1070,7 +1072,7 @@ def _foot_kernel(gray: NDArray[np.uint8], rows: NDArray[np.int64], depth: int, p
                             break
                 if ok:
                     sm = ssum / (y - r)
-                    if a < p - margin and (smax - smin >= ramp or p - sm >= dark):
+                    if a < p - margin and (smax - smin >= ramp or p - sm >= dark or unsupported):
                         out[x] = y
             v = float(gray[y, x])
             smax, smin, ssum = max(smax, v), min(smin, v), ssum + v
@@ -1239,7 +1241,7 @@ def _apply_runs(rows: NDArray[np.int64], found: NDArray[np.int64], min_run: int,
 
 def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: int = 30, run_frac: float = 0.04,
               plateau_px: int = 5, plateau_tol: float = 5.0, margin: float = 4.0, min_step: float = 3.0,
-              ramp: float = 4.0, dark: float = 12.0, gap_px: int = 2) -> NDArray[np.float64]:
+              ramp: float = 4.0, dark: float = 12.0, edgeless: float = 2.0, gap_px: int = 2) -> NDArray[np.float64]:
     """Move a ground-mode horizon that follows the foot of a mountain down to the far edge of the ground.
 
     Under overcast skies the drivable snow often ends against the snowy foot of distant terrain: the
@@ -1256,7 +1258,10 @@ def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: i
     * the three rows above ``r`` are darker than ``p - margin`` too (rock or foot above the line: a
       shadow band under a bright sky or fog is no foot), and the strip is a ramp (range ``>= ramp``)
       or clearly darker (``p - mean >= dark``) (a uniform strip only a few levels darker is a shading
-      band of the ground itself).
+      band of the ground itself), or the line has no step at all: the three rows from ``r`` down are
+      within ``edgeless`` levels of the three above (the line lies inside one smooth region, the
+      mountain face or its foot, and marks no boundary; a shading band's top is a step). ``edgeless < 0``
+      turns that case off.
 
     Segment-level evidence: the move is made only on runs of at least ``run_frac`` x the width of
     consecutive columns whose new rows change by at most 2 per column (a long edge, not grain); up to
@@ -1272,7 +1277,8 @@ def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: i
         return rows
     return _skip_runs(gray, rows, lambda g, base: _foot_kernel(g, base, int(depth_px), int(plateau_px),
                                                                float(plateau_tol), float(margin), float(min_step),
-                                                               float(ramp), float(dark)), run_frac, gap_px)
+                                                               float(ramp), float(dark), float(edgeless)),
+                      run_frac, gap_px)
 
 
 #: Rows of band kept above the refinement search range: the ramp walk and its clean reference above.
@@ -1355,6 +1361,7 @@ def extract_horizon(
     fog_depth_px: int = 12,
     foot_depth_px: int = 30,
     foot_run_frac: float = 0.04,
+    foot_edgeless: float = 2.0,
     skip_gap_px: int = 2,
     sky_cues: bool = True,
     sky_chroma_gain: float = 2.0,
@@ -1429,6 +1436,8 @@ def extract_horizon(
         width where the line follows a mountain foot are moved down, by up to ``foot_depth_px`` rows,
         to the far edge of the ground below it (:func:`foot_skip`; ``foot_run_frac`` is also the
         minimum run of :func:`fog_skip`); 0 turns it off.
+    foot_edgeless : the foot skip also moves a line that has no step under it (within this many grey
+        levels) over a uniform strip only a few levels darker than the ground (:func:`foot_skip`); < 0: off.
     skip_gap_px : ground mode: runs of the fog and foot skips bridge up to this many stray columns
         (sensor noise knocks single columns out of their per-column tests; docs/roi.md "Third round:
         robustness to camera effects"); 0: the third round's unbridged runs.
@@ -1587,7 +1596,7 @@ def extract_horizon(
                             run_frac=foot_run_frac, gap_px=skip_gap_px)
         if not sky and foot_depth_px > 0:
             rows = foot_skip(gray_full, _clip(rows, 0.0, h_full - 1.0), depth_px=foot_depth_px,
-                             run_frac=foot_run_frac, gap_px=skip_gap_px)
+                             run_frac=foot_run_frac, edgeless=foot_edgeless, gap_px=skip_gap_px)
         if not sky and ground_to_top and ground_to_top_px > 0:
             # last: a line the foot skip moved off a mountain's top rows is no boundary-free column
             rows = top_rows(gray_full, _clip(rows, 0.0, h_full - 1.0), top_px=ground_to_top_px)
