@@ -141,6 +141,13 @@ def enu_to_geodetic(enu_m: ArrayLike, origin: GeodeticOrigin) -> FloatArray:
     return np.stack([lat, lon, enu[..., 2] + origin.alt_m], axis=-1)
 
 
+def path_distance(points: ArrayLike) -> FloatArray:
+    """(N,) distance travelled along the polyline ``points`` (N, D) from its first point, in its units
+    (``[0.0]`` for an empty polyline, so that ``[-1]`` is always its length)."""
+    p = np.asarray(points, dtype=np.float64)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+
+
 def in_box(xy: ArrayLike, box: tuple[float, float, float, float]) -> NDArray[np.bool_]:
     """(N,) True where the points ``xy`` (N, 2) lie in ``box = (xmin, xmax, ymin, ymax)`` (edges included)."""
     p = np.asarray(xy, dtype=np.float64)

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.config import StackConfig, save_yaml
-from arcticnav.geometry import hillshade, in_box, quat_multiply, quat_to_matrix
+from arcticnav.geometry import hillshade, in_box, path_distance, quat_multiply, quat_to_matrix
 from arcticnav.mapping.gp import ElevationObs, SlopeObs
 from arcticnav.types import Frame, Pose, Trajectory
 
@@ -251,7 +251,7 @@ def _moved_landmarks(lm: Any, shift_m: FloatArray) -> Any:
 def _path_elevations(traj: Trajectory, *, spacing_m: float, base_above_ground_m: float) -> ElevationObs:
     """Ground heights under the estimated path every ``spacing_m`` of travel (the map's fallback datum)."""
     p = traj.position_m
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p[:, :2], axis=0).T))])
+    s = path_distance(p[:, :2])
     picks = np.unique(np.searchsorted(s, np.arange(0.0, s[-1] + 1e-9, spacing_m)).clip(0, len(s) - 1))
     var = (np.asarray(traj.position_cov_m2)[picks, 2, 2] if traj.position_cov_m2 is not None
            else np.full(picks.size, 25.0))
@@ -333,7 +333,7 @@ def run_stack(traverse_dir: str | Path, out_dir: str | Path, *, config: StackCon
         "gps_sigma_rated_m": loc_cfg.gps_sigma_rated_m, "pose_source": cfg.pose_source,
         "odometry_scale_error_frac": loc.fusion.scale_error,
         "t_end_s": float(live.t_s[-1]), "until_s": cfg.until_s,
-        "path_length_m": float(np.sum(np.hypot(*np.diff(poses.position_m[:, :2], axis=0).T))),
+        "path_length_m": float(path_distance(poses.position_m[:, :2])[-1]),
         "filter_attitude_sigma_deg": _degrees(filter_attitude_sigma(live)),
     }
     if cfg.until_s is not None:

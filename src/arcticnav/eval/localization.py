@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.geometry import quat_to_euler, quat_to_matrix, wrap_angle
+from arcticnav.geometry import path_distance, quat_to_euler, quat_to_matrix, wrap_angle
 from arcticnav.io.bag import is_complete
 from arcticnav.types import Frame, Trajectory
 
@@ -199,7 +199,7 @@ def rpe(estimate: Trajectory, truth: Trajectory, *, delta_m: float = 10.0) -> di
     ie, it = match_times(estimate.t_s, truth.t_s)
     pe, qe = estimate.position_m[ie], estimate.orientation_wxyz[ie]
     pt, qt = truth.position_m[it], truth.orientation_wxyz[it]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pt, axis=0), axis=1))])
+    s = path_distance(pt)
     j = np.searchsorted(s, s + delta_m)
     i = np.flatnonzero(j < len(s))
     j = j[i]
@@ -862,7 +862,7 @@ def run_localization_eval(
 
             write_tum(run_dir / "truth.tum", truth)
             per_est: dict[str, Any] = {
-                "_distance_m": float(np.sum(np.linalg.norm(np.diff(truth.position_m[:, :2], axis=0), axis=1))),
+                "_distance_m": float(path_distance(truth.position_m[:, :2])[-1]),
                 "_frames": len(frames),
                 "_duration_s": float(truth.t_s[-1] - truth.t_s[0]),
             }

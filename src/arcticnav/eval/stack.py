@@ -28,6 +28,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from arcticnav.geometry import path_distance
+
 FloatArray = NDArray[np.float64]
 
 __all__ = ["horizon_masks_from_rows", "map_errors", "report_table", "score_map", "score_stack"]
@@ -145,7 +147,7 @@ def _map_scores(traverse_dir: Path, stack_dir: Path, *, corridor_m: float, datum
     d = datum_sigma_m
     scores: dict[str, Any] = {
         "written": True, "corridor_m": corridor_m, "datum_sigma_m": d,
-        "path_length_m": float(np.sum(np.hypot(*np.diff(path, axis=0).T))),
+        "path_length_m": float(path_distance(path)[-1]),
         "map_size_m": [float(m.bounds[1] - m.bounds[0]), float(m.bounds[3] - m.bounds[2])],
         "corridor": map_errors(m.mean_m, std, truth, dist <= corridor_m, datum_sigma_m=d),
         "whole_map": map_errors(m.mean_m, std, truth, np.ones_like(inside), datum_sigma_m=d),

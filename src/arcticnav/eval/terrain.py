@@ -40,6 +40,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from arcticnav.geometry import path_distance
 from arcticnav.mapping.gp import AttitudeBias, ElevationObs, SlopeObs, SquaredExponential, TerrainGP
 from arcticnav.mapping.observations import LandmarkSelection, grid_slopes, landmark_elevations
 
@@ -92,14 +93,14 @@ def s_path(
         return np.column_stack([cx + amp * np.sin(2 * np.pi * t), cy - span / 2 + span * t])
 
     def length(amp: float) -> float:
-        return float(np.sum(np.hypot(*np.diff(curve(amp), axis=0).T)))
+        return float(path_distance(curve(amp))[-1])
 
     lo, hi = 0.0, 0.5 * (xmax - xmin)
     for _ in range(60):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if length(mid) < length_m else (lo, mid)
     pts = curve(0.5 * (lo + hi))
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    s = path_distance(pts)
     si = np.arange(0.0, s[-1] + 1e-9, step_m)
     return np.column_stack([np.interp(si, s, pts[:, 0]), np.interp(si, s, pts[:, 1])])
 
@@ -259,7 +260,7 @@ def slam_landmark_statistics(
         raise ValueError(f"landmark positions must be (M, 3) with M >= 1, got {pos.shape}")
     if path.ndim != 2 or path.shape[1] != 2 or path.shape[0] < 2:
         raise ValueError(f"path must be (N, 2) with N >= 2, got {path.shape}")
-    length = float(np.sum(np.hypot(*np.diff(path, axis=0).T)))
+    length = float(path_distance(path)[-1])
     sigma = np.sqrt(np.maximum(np.linalg.eigvalsh(0.5 * (cov + np.swapaxes(cov, 1, 2)))[:, -1], 0.0))
     dist = cKDTree(path).query(pos[:, :2])[0]
     err = None if terrain is None else pos[:, 2] - np.asarray(terrain.elevation(pos[:, 0], pos[:, 1]), dtype=np.float64)
@@ -292,8 +293,7 @@ def synthesise_observations(
 ) -> SyntheticObservations:
     """Landmark estimates and slope samples along ``path`` from the true terrain (see module notes)."""
     xmin, xmax, ymin, ymax = bounds
-    seg = np.hypot(*np.diff(path, axis=0).T)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = path_distance(path)
     total = s[-1]
     heading = _headings(path)
 
@@ -809,7 +809,7 @@ def run_terrain_eval(out_dir: str | Path, config: TerrainEvalConfig | None = Non
     metrics = {
         "site": {"name": getattr(terrain, "name", cfg.preset), "bounds_m": list(bounds),
                  "dem_path": cfg.dem_path, "truth_std_m": float(truth.std()),
-                 "path_length_m": float(np.sum(np.hypot(*np.diff(path, axis=0).T)))},
+                 "path_length_m": float(path_distance(path)[-1])},
         "regional_prior": regional,
         "hyperprior": None if hyperprior_for(cfg, regional) is None else asdict(hyperprior_for(cfg, regional)),
         "mean_prior_std": cfg.mean_prior_std,

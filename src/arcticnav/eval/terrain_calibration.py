@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from arcticnav.geometry import path_distance
 from arcticnav.mapping.gp import (
     AttitudeBias,
     ElevationObs,
@@ -259,7 +260,7 @@ def eval_observations(terrain: object, config: object) -> tuple[object, float]:
     path = s_path(bounds, length_m=config.path_length_m)  # type: ignore[attr-defined]
     obs = synthesise_observations(terrain, path, bounds, rng, landmarks=config.landmarks,  # type: ignore[arg-type, attr-defined]
                                   slopes=config.slopes)  # type: ignore[attr-defined]
-    return obs, float(np.sum(np.hypot(*np.diff(path, axis=0).T)))
+    return obs, float(path_distance(path)[-1])
 
 
 def eval_geometries(terrain: object, config: object) -> dict[float, ObservationGeometry]:

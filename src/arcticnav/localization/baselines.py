@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.geometry import quat_from_euler, quat_to_euler, wrap_angle
+from arcticnav.geometry import path_distance, quat_from_euler, quat_to_euler, wrap_angle
 from arcticnav.localization.motion import attitude_from_gravity
 from arcticnav.types import Frame, GpsFix, ImuSample, Odometry, Trajectory
 
@@ -198,7 +198,7 @@ def initial_pose(
     if odoms:
         t_odom = np.array([o.t_s for o in odoms])
         xy_odom = np.array([o.position_m[:2] for o in odoms])
-        travelled = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy_odom, axis=0), axis=1))])
+        travelled = path_distance(xy_odom)
         reach = min(init_distance_m, travelled[-1])
         t_end = float(t_odom[np.searchsorted(travelled, reach)])
         window = [f for f in fixes if t_odom[0] <= f.t_s <= t_end]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from arcticnav.geometry import wrap_angle
+from arcticnav.geometry import path_distance, wrap_angle
 
 PATH_KINDS = ("straight", "loop", "switchback")
 
@@ -102,8 +102,7 @@ class PurePursuit:
     max_yaw_rate_radps: float = 0.8
 
     def __post_init__(self) -> None:
-        seg = np.diff(self.path_xy_m, axis=0)
-        self._s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])
+        self._s = path_distance(self.path_xy_m)
         self._progress_m = 0.0
 
     @property

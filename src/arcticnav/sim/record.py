@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from arcticnav.config import SimConfig, save_yaml, weather_preset
-from arcticnav.geometry import quat_to_euler
+from arcticnav.geometry import path_distance, quat_to_euler
 from arcticnav.io.bag import TraverseWriter
 from arcticnav.io.geotiff import write_terrain_tif
 from arcticnav.sim.paths import PATH_KINDS, PurePursuit, make_path
@@ -191,6 +191,6 @@ def record_traverse(
     xyz = np.array(trajectory)
     return RecordSummary(
         out_dir=out, frames=len(trajectory), gps_fixes=n_gps, duration_s=config.duration_s,
-        distance_m=float(np.sum(np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1))),
+        distance_m=float(path_distance(xyz[:, :2])[-1]),
         path_xy_m=path_xy, trajectory_xyz_m=xyz,
     )
