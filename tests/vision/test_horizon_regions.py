@@ -210,6 +210,10 @@ def test_top_rows_fills_columns_with_no_boundary_in_view():
     # off, and a too-small image, leave the rows alone
     np.testing.assert_array_equal(top_rows(gray, rows, top_px=0), rows)
     np.testing.assert_array_equal(top_rows(gray[:10], rows), rows)
+    with pytest.raises(ValueError, match="rows must have shape"):
+        top_rows(gray, rows[:5])
+    with pytest.raises(ValueError, match="finite"):
+        top_rows(gray, np.full(8, np.nan))
 
 
 def test_foot_skip_bridges_stray_columns():

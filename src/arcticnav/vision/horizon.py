@@ -75,6 +75,7 @@ __all__ = [
     "rows_from_mask",
     "seed_region_mask",
     "seed_statistics",
+    "top_rows",
 ]
 
 MODES = ("ground", "sky")
@@ -917,10 +918,11 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     dynamic programme then finds the best path whose offset changes by at most ``max_step`` px per column
     at ``step_cost`` per px. With ``line_px > 0`` the boundary then moves down over up to ``line_px``
     rows of a thin extremal line (:func:`_line_skip`, tolerance ``line_tol``, ``line_polarity``) where
-    the ramp walk did not move it. With ``snap_px > 0`` each column's boundary is first moved, within ``snap_px`` rows, to
-    the largest one-row step of the unsmoothed band (of the local polarity) where that step exceeds the
-    one at the path by more than ``snap_margin`` levels (:func:`_snap_kernel`): the smoothing along the
-    line blurs the one-row staircase of a slanted edge, and the path can sit one row off on it.
+    the ramp walk did not move it. With ``snap_px > 0`` each column's boundary is first moved, within
+    ``snap_px`` rows, to the largest one-row step of the unsmoothed band (of the local polarity) where
+    that step exceeds the one at the path by more than ``snap_margin`` levels (:func:`_snap_kernel`):
+    the smoothing along the line blurs the one-row staircase of a slanted edge, and the path can sit
+    one row off on it.
     Returns refined rows (first row below the boundary), integer-valued floats.
     """
     h, w = gray.shape
@@ -1170,12 +1172,13 @@ def top_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, top_px: int 
 
     Where rising ground fills a column up to the top of the image, the refinement has no step to snap
     to and follows snow texture a few rows below the top, continuing the boundary of the neighbouring
-    columns (cirque/overcast: 10 of the 16 frames between 0.014 and 0.15 % misclassified). Per column
+    columns (on the simulated cirque/overcast site, most of the near-exact frames' errors). Per column
     with its boundary ``k`` (first ground row) in ``1..top_px``, the rows above it are ground too when
     every one of them lies within ``tol`` grey levels of the range of the ``ground_px`` rows from ``k``
     down: nothing above the line differs from the ground below it. Those columns get row 0; a sky,
     cloud or mountain above the line that differs from the snow keeps it. Returns new rows.
     """
+    _check_skip_input(gray, rows, 0, "top_rows")
     if top_px < 1 or gray.shape[0] < top_px + ground_px + 1:
         return rows
     cols = np.flatnonzero((rows >= 1.0) & (rows < top_px + 1.0))
