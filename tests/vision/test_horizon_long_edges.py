@@ -13,6 +13,7 @@ from arcticnav.vision.horizon import (
     _line_skip,
     extract_horizon,
     predicted_horizon_rows,
+    refine_rows,
 )
 
 H, W = 480, 640
@@ -128,6 +129,10 @@ def test_line_skip_polarity_keeps_a_bright_rim_as_ground():
     assert _line_skip(raw, k, cols, max_px=2, tol=2.0).tolist() == [0, 2]  # default: dark lines only
     assert _line_skip(raw, k, cols, max_px=2, tol=2.0, polarity=0).tolist() == [2, 2]
     assert _line_skip(raw, k, cols, max_px=2, tol=2.0, polarity=1).tolist() == [2, 0]
+    with pytest.raises(ValueError, match="line_skip_polarity"):
+        extract_horizon(np.full((48, 64), 200, np.uint8), line_skip_polarity=2)
+    with pytest.raises(ValueError, match="line_polarity"):
+        refine_rows(np.full((48, 64), 200, np.uint8), np.full(64, 20.0), radius_px=3, line_px=2, line_polarity=5)
 
 
 def test_column_share_matches_the_numpy_formula():

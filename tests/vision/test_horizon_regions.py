@@ -210,10 +210,16 @@ def test_top_rows_fills_columns_with_no_boundary_in_view():
     # off, and a too-small image, leave the rows alone
     np.testing.assert_array_equal(top_rows(gray, rows, top_px=0), rows)
     np.testing.assert_array_equal(top_rows(gray[:10], rows), rows)
+    # the top_px edge (8 moves, 9 stays) and fractional rows (rounded, like the other stages)
+    gray = rng.integers(180, 187, (40, 3)).astype(np.uint8)
+    np.testing.assert_array_equal(top_rows(gray, [8.0, 9.0, 8.4]), [0.0, 9.0, 0.0])
+    sky = gray.copy()
+    sky[0:2] = 150  # a darker sky in rows 0-1 over the snow from row 2
+    np.testing.assert_array_equal(top_rows(sky, [1.6, 2.0, 2.4]), [1.6, 2.0, 2.4])
     with pytest.raises(ValueError, match="rows must have shape"):
         top_rows(gray, rows[:5])
     with pytest.raises(ValueError, match="finite"):
-        top_rows(gray, np.full(8, np.nan))
+        top_rows(gray, np.full(3, np.nan))
 
 
 def test_foot_skip_bridges_stray_columns():

@@ -31,7 +31,8 @@ line is moved below a thin dark line at the boundary (:func:`_line_skip`). In gr
 refinement also snaps each column to the nearest one-row step, and region stages then move runs of
 columns where the line is off the drivable surface's far edge: up to the lower end of uniform fog
 (:func:`fog_skip`), down past a mountain's snowy foot (:func:`foot_skip`), and to the top row where
-the traced line leaves the image (rising terrain). In sky mode eqs 12-15
+the traced line leaves the image or lies in the top rows with nothing above it but ground (rising
+terrain; :func:`top_rows`). In sky mode eqs 12-15
 take colour and the shape of the sky into account (:func:`_sky_weights`): a blue-red chroma channel
 in the band statistics, one-sided "sky-like" tests, and the checks that the region above a candidate
 is sky and that the candidate is the lowest boundary of the sky (a cloud edge has sky below it).
@@ -925,6 +926,8 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
     one row off on it.
     Returns refined rows (first row below the boundary), integer-valued floats.
     """
+    if line_polarity not in (-1, 0, 1):
+        raise ValueError(f"refine_rows: line_polarity must be -1, 0 or 1, got {line_polarity!r}")
     h, w = gray.shape
     if h < 8 or w < 2 or radius_px < 1:
         return rows
@@ -1173,18 +1176,24 @@ def top_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, top_px: int 
     Where rising ground fills a column up to the top of the image, the refinement has no step to snap
     to and follows snow texture a few rows below the top, continuing the boundary of the neighbouring
     columns (on the simulated cirque/overcast site, most of the near-exact frames' errors). Per column
-    with its boundary ``k`` (first ground row) in ``1..top_px``, the rows above it are ground too when
-    every one of them lies within ``tol`` grey levels of the range of the ``ground_px`` rows from ``k``
-    down: nothing above the line differs from the ground below it. Those columns get row 0; a sky,
-    cloud or mountain above the line that differs from the snow keeps it. Returns new rows.
+    with its boundary ``k = round(rows[x])`` (first ground row) in ``1..top_px``, the rows above it are
+    ground too when every one of them lies within ``tol`` grey levels of the range of the ``ground_px``
+    rows from ``k`` down: nothing above the line differs from the ground below it. Those columns get
+    row 0; a sky, cloud or mountain above the line that differs from the snow keeps it. Unlike the fog
+    and foot skips this is decided per column, without a minimum run: the test needs no edge to follow,
+    and on the simulated sites a sky within 2 levels of the snow's range in those few rows was rare
+    (docs/roi.md, fourth round). Returns new rows (float64).
     """
+    rows = np.asarray(rows, dtype=np.float64)
     _check_skip_input(gray, rows, 0, "top_rows")
+    out = rows.copy()
     if top_px < 1 or gray.shape[0] < top_px + ground_px + 1:
-        return rows
-    cols = np.flatnonzero((rows >= 1.0) & (rows < top_px + 1.0))
+        return out
+    k_all = np.round(rows).astype(np.int64)
+    cols = np.flatnonzero((k_all >= 1) & (k_all <= top_px))
     if not cols.size:  # the common case: no boundary near the top
-        return rows
-    k = rows[cols].astype(np.int64)[None, :]
+        return out
+    k = k_all[cols][None, :]
     band = gray[: top_px + ground_px, cols].astype(np.int16)  # (top_px + ground_px, columns near the top)
     r = np.arange(band.shape[0])[:, None]
     ground = (r >= k) & (r < k + ground_px)
@@ -1192,7 +1201,6 @@ def top_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, top_px: int 
     big, small = np.int16(32767), np.int16(-32768)
     g_lo, g_hi = np.where(ground, band, big).min(axis=0), np.where(ground, band, small).max(axis=0)
     a_lo, a_hi = np.where(above, band, big).min(axis=0), np.where(above, band, small).max(axis=0)
-    out = rows.copy()
     out[cols[(a_lo >= g_lo - tol) & (a_hi <= g_hi + tol)]] = 0.0
     return out
 
@@ -1261,10 +1269,10 @@ def foot_skip(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, depth_px: i
     * the three rows above ``r`` are darker than ``p - margin`` too (rock or foot above the line: a
       shadow band under a bright sky or fog is no foot), and the strip is a ramp (range ``>= ramp``)
       or clearly darker (``p - mean >= dark``) (a uniform strip only a few levels darker is a shading
-      band of the ground itself), or the line has no step at all: the three rows from ``r`` down are
-      within ``edgeless`` levels of the three above (the line lies inside one smooth region, the
-      mountain face or its foot, and marks no boundary; a shading band's top is a step). ``edgeless < 0``
-      turns that case off.
+      band of the ground itself), or the line has no step at all: the mean of the three rows from ``r``
+      down is within ``edgeless`` levels of the mean of the three above (the line lies inside one
+      smooth region, the mountain face or its foot, and marks no boundary; a shading band's top is a
+      step). ``edgeless < 0`` turns that case off.
 
     Segment-level evidence: the move is made only on runs of at least ``run_frac`` x the width of
     consecutive columns whose new rows change by at most 2 per column (a long edge, not grain); up to
@@ -1468,6 +1476,8 @@ def extract_horizon(
     image = check_image(image, caller="extract_horizon")
     if mode not in MODES:
         raise ValueError(f"extract_horizon: mode must be one of {MODES}, got {mode!r}")
+    if line_skip_polarity not in (-1, 0, 1):
+        raise ValueError(f"extract_horizon: line_skip_polarity must be -1, 0 or 1, got {line_skip_polarity!r}")
     if min(sky_chroma_gain, sky_lowest, sky_above) < 0.0:
         raise ValueError("extract_horizon: sky_chroma_gain, sky_lowest and sky_above must be >= 0, got "
                          f"{sky_chroma_gain}, {sky_lowest}, {sky_above}")
