@@ -10,7 +10,9 @@ from arcticnav.vision.horizon import (
     _area_taps,
     _column_share,
     _gravity_row,
+    _gather_band,
     _line_skip,
+    _ramp_shift,
     extract_horizon,
     predicted_horizon_rows,
     refine_rows,
@@ -187,3 +189,53 @@ def test_default_seed_statistics_match_the_mask_form(shape):
 
     gray = np.random.default_rng(6).integers(0, 256, shape, dtype=np.uint8)
     assert _seed_statistics_default(gray) == seed_statistics(gray, seed_region_mask(*shape))
+
+
+def _ramp_shift_reference(raw, k, cols, *, walk_px, departure=0.25, texture=0.05):
+    """The array form of the ramp walk that ``_ramp_shift``'s kernel replaced (float32 throughout)."""
+    nrow, ncol = raw.shape
+    pix = np.ascontiguousarray(raw).ravel()
+    at = k * ncol + cols
+
+    def row(o):
+        return pix.take(at + o * ncol)
+
+    ref = np.stack([row(-walk_px - 3), row(-walk_px - 2), row(-walk_px - 1)])
+    a = ref.mean(axis=0)
+    step = 0.5 * (row(1) + pix.take(np.minimum(k + 2, nrow - 1) * ncol + cols)) - a
+    tol = departure * np.abs(step)
+    sgn = np.sign(step)
+    grain = np.abs(np.diff(ref, axis=1)).mean(axis=0)
+    grain = np.append(grain, grain[-1])
+    flat = (np.ptp(ref, axis=0) <= tol) & (grain <= texture * np.abs(step) + 1.0) & (step < 0)
+    above = np.stack([(row(-j) - a) * sgn > tol for j in range(1, walk_px + 1)])
+    up = np.cumprod(above, axis=0).sum(axis=0) * flat
+    down = ((row(0) - a) * sgn <= tol) & (up == 0) & flat
+    return down.astype(np.int64) - up
+
+
+def test_ramp_kernel_matches_the_array_form_bit_for_bit():
+    rng = np.random.default_rng(7)
+    moved = 0
+    for _ in range(2000):
+        w = int(rng.integers(2, 40))
+        raw = rng.normal(200.0, rng.uniform(0.1, 6.0), (30, w)).astype(np.float32)
+        raw[int(rng.integers(5, 25)):] -= np.float32(rng.uniform(-20.0, 20.0))  # a step, either polarity
+        if rng.random() < 0.7:
+            raw = np.round(np.clip(raw, 0, 255)).astype(np.float32)  # grey levels, as from an 8-bit image
+        k = rng.integers(8, 27, w).astype(np.int64)
+        cols = rng.permutation(w) if rng.random() < 0.2 else np.arange(w)
+        expected = _ramp_shift_reference(raw, k, cols, walk_px=4)
+        np.testing.assert_array_equal(_ramp_shift(raw, k, cols, walk_px=4), expected)
+        moved += int(np.count_nonzero(expected))
+    assert moved > 500  # the cases exercise the walk, not only its early exits
+
+
+def test_gather_band_matches_clipped_fancy_indexing():
+    rng = np.random.default_rng(8)
+    gray = rng.integers(0, 256, (37, 23), dtype=np.uint8)
+    base = rng.integers(-5, 42, 23).astype(np.int64)
+    offs = np.arange(-17, 13)
+    yy = np.clip(base[None, :] + offs[:, None], 0, 36)
+    expected = gray[yy, np.arange(23)[None, :]].astype(np.float32)
+    np.testing.assert_array_equal(_gather_band(gray, base, -17, 13), expected)

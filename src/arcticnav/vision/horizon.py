@@ -496,25 +496,41 @@ def _segments_from_edges(edges: NDArray[np.uint8], *, min_length_px: float, rdp_
     if not polys:
         return np.zeros((0, 4))
     lengths = np.fromiter(map(len, polys), np.int64, len(polys))
-    points = np.concatenate(polys).reshape(-1, 2).astype(np.float64)
-    if row_offset:
-        points[:, 1] += row_offset
-    first_of_piece = np.zeros(len(points), dtype=bool)
-    first_of_piece[np.cumsum(lengths) - lengths] = True
-    last_of_piece = np.roll(first_of_piece, -1)
-    seg = np.hstack([points[~last_of_piece], points[~first_of_piece]])
-    swap = seg[:, 0] > seg[:, 2]
-    seg[swap] = seg[swap][:, [2, 3, 0, 1]]
-    ddx, ddy = seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1]
-    keep = (np.hypot(ddx, ddy) >= min_length_px) & (ddx >= 1.0) & (np.abs(ddy) <= max_slope * ddx)
-    seg = seg[keep]
-    # findContours walks each thin edge out and back: drop the duplicates (integer corners; one int64
-    # key per segment orders like the rows, and a 1-D unique is much faster than ``axis=0``).
-    corners = np.round(seg).astype(np.int64)
+    points = np.concatenate(polys).reshape(-1, 2)
+    return _pieces_to_segments(points, lengths, float(min_length_px), float(max_slope), int(size),
+                               int(row_offset))
+
+
+@numba.njit(cache=True)
+def _pieces_to_segments(points: NDArray[np.int32], lengths: NDArray[np.int64], min_length_px: float,
+                        max_slope: float, size: int, row_offset: int) -> NDArray[np.float64]:
+    """Consecutive points of each RDP piece -> (S, 4) segments ``x1 <= x2`` at least ``min_length_px``
+    long and at most ``max_slope`` steep, in piece order, each distinct segment once (its first
+    occurrence: findContours walks each thin edge out and back). Rows are shifted by ``row_offset``."""
+    n = points.shape[0] - lengths.shape[0]
+    seg = np.empty((max(n, 0), 4))
+    key = np.empty(max(n, 0), np.int64)
     base = size + 1
-    key = ((corners[:, 0] * base + corners[:, 1]) * base + corners[:, 2]) * base + corners[:, 3]
-    _, first = np.unique(key, return_index=True)
-    return seg[np.sort(first)]
+    m = 0
+    start = 0
+    for piece in range(lengths.shape[0]):
+        for i in range(start, start + lengths[piece] - 1):
+            xa, ya = float(points[i, 0]), float(points[i, 1] + row_offset)
+            xb, yb = float(points[i + 1, 0]), float(points[i + 1, 1] + row_offset)
+            if xa > xb:
+                xa, ya, xb, yb = xb, yb, xa, ya
+            ddx, ddy = xb - xa, yb - ya
+            if math.hypot(ddx, ddy) >= min_length_px and ddx >= 1.0 and abs(ddy) <= max_slope * ddx:
+                seg[m, 0], seg[m, 1], seg[m, 2], seg[m, 3] = xa, ya, xb, yb
+                key[m] = ((int(xa) * base + int(ya)) * base + int(xb)) * base + int(yb)
+                m += 1
+        start += lengths[piece]
+    order = np.argsort(key[:m], kind="mergesort")  # stable: the first of equal keys comes first
+    first = np.zeros(m, np.bool_)
+    for j in range(m):
+        if j == 0 or key[order[j]] != key[order[j - 1]]:
+            first[order[j]] = True
+    return seg[:m][first]
 
 
 def _long_faint_segments(gradients: tuple[NDArray[np.int16], NDArray[np.int16], NDArray[np.int32]],
@@ -933,10 +949,9 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
         return rows
     base = np.round(rows).astype(np.int64)
     pad = _REFINE_PAD
-    offs = np.arange(-radius_px - pad, radius_px + 4)  # d at offsets -R..R needs y-2..y+1; pad for the walk
     cols = np.arange(w)
-    yy = _clip(base[None, :] + offs[:, None], 0, h - 1)
-    raw = np.ascontiguousarray(gray).ravel().take(yy * w + cols[None, :]).astype(np.float32)  # (2R+pad+4, W)
+    # rows base - R - pad .. base + R + 3 per column, clipped: d at offsets -R..R needs y-2..y+1; pad for the walk
+    raw = _gather_band(np.ascontiguousarray(gray), base, -radius_px - pad, radius_px + 4)  # (2R+pad+4, W)
     band = raw
     if smooth_px > 0:
         band = cv2.GaussianBlur(band, (0, 0), sigmaX=smooth_px, sigmaY=1e-3,
@@ -962,6 +977,18 @@ def refine_rows(gray: NDArray[np.uint8], rows: NDArray[np.float64], *, radius_px
         shift = shift + _line_skip(raw, k, cols, max_px=line_px, tol=line_tol,
                                        polarity=line_polarity) * (shift == 0)
     return _clip(base + path - radius_px + shift, 0, h - 1).astype(np.float64)
+
+
+@numba.njit(cache=True)
+def _gather_band(gray: NDArray[np.uint8], base: NDArray[np.int64], lo: int, hi: int) -> NDArray[np.float32]:
+    """(hi - lo, W) float32: per column ``x``, the rows ``base[x] + lo .. base[x] + hi - 1`` of ``gray``,
+    clipped to the image (:func:`refine_rows`)."""
+    h, w = gray.shape
+    out = np.empty((hi - lo, w), np.float32)
+    for i in range(hi - lo):
+        for x in range(w):
+            out[i, x] = gray[min(max(base[x] + lo + i, 0), h - 1), x]
+    return out
 
 
 @numba.njit(cache=True)
@@ -1313,25 +1340,49 @@ def _ramp_shift(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np
     columns than it fixed; the walk cut plateau/white-out's misclassified pixels from 0.24 % to 0.03 %
     on 12 frames). Returns the shift in rows.
     """
-    nrow, ncol = raw.shape
-    pix = np.ascontiguousarray(raw).ravel()
-    at = k * ncol + cols  # flat index of raw[k[x], x]; a 1-D take is much faster than 2-D fancy indexing
-    def row(o: int) -> NDArray[np.float32]:  # raw[k + o, cols]
-        return pix.take(at + o * ncol)
-    ref = np.stack([row(-walk_px - 3), row(-walk_px - 2), row(-walk_px - 1)])
-    a = ref.mean(axis=0)
-    g = 0.5 * (row(1) + pix.take(np.minimum(k + 2, nrow - 1) * ncol + cols))
-    step = g - a
-    tol = departure * np.abs(step)
-    sgn = np.sign(step)
-    grain = np.abs(np.diff(ref, axis=1)).mean(axis=0)  # horizontal texture
-    grain = np.append(grain, grain[-1])
-    # only where the background above is uniform (sky, fog), not a textured mountain face
-    flat = (np.ptp(ref, axis=0) <= tol) & (grain <= texture * np.abs(step) + 1.0) & (step < 0)
-    above = np.stack([(row(-j) - a) * sgn > tol for j in range(1, walk_px + 1)])
-    up = np.cumprod(above, axis=0).sum(axis=0) * flat
-    down = ((row(0) - a) * sgn <= tol) & (up == 0) & flat
-    return down.astype(np.int64) - up
+    return _ramp_kernel(np.ascontiguousarray(raw, dtype=np.float32), np.asarray(k, np.int64),
+                        np.asarray(cols, np.int64), int(walk_px), float(departure), float(texture))
+
+
+@numba.njit(cache=True)
+def _ramp_kernel(raw: NDArray[np.float32], k: NDArray[np.int64], cols: NDArray[np.int64], walk_px: int,
+                 departure: float, texture: float) -> NDArray[np.int64]:
+    """Per-column loop of :func:`_ramp_shift`, in float32 like the array form it replaced (bit for bit:
+    the same sums in the same order; ``tests/vision/test_horizon_long_edges.py`` keeps that form as the
+    reference). The horizontal grain of column ``c`` is taken against column ``c + 1`` at that column's
+    own rows; the last column repeats its neighbour's."""
+    nrow = raw.shape[0]
+    m = cols.shape[0]
+    three, half, one = np.float32(3.0), np.float32(0.5), np.float32(1.0)
+    dep, tex = np.float32(departure), np.float32(texture)
+    ref = np.empty((3, m), np.float32)  # the background rows above the walk range, per column
+    a = np.empty(m, np.float32)
+    for c in range(m):
+        for i in range(3):
+            ref[i, c] = raw[k[c] - walk_px - 3 + i, cols[c]]
+        a[c] = (ref[0, c] + ref[1, c] + ref[2, c]) / three
+    out = np.zeros(m, np.int64)
+    for c in range(m):
+        x, kk = cols[c], k[c]
+        step = half * (raw[kk + 1, x] + raw[min(kk + 2, nrow - 1), x]) - a[c]
+        tol = dep * abs(step)
+        sgn = one if step > 0 else (-one if step < 0 else np.float32(0.0))
+        cg = min(c, m - 2)
+        grain = (abs(ref[0, cg + 1] - ref[0, cg]) + abs(ref[1, cg + 1] - ref[1, cg])
+                 + abs(ref[2, cg + 1] - ref[2, cg])) / three
+        spread = max(ref[0, c], ref[1, c], ref[2, c]) - min(ref[0, c], ref[1, c], ref[2, c])
+        if not (spread <= tol and grain <= tex * abs(step) + one and step < 0):
+            continue  # a textured or darker background: no fog ramp
+        up = 0
+        for j in range(1, walk_px + 1):
+            if (raw[kk - j, x] - a[c]) * sgn <= tol:
+                break
+            up += 1
+        if up > 0:
+            out[c] = -up
+        elif (raw[kk, x] - a[c]) * sgn <= tol:
+            out[c] = 1
+    return out
 
 
 # --------------------------------------------------------------------------------------------------
